@@ -755,6 +755,12 @@ class CodaDataset:
         """
         return list(self._index(seq))
 
+    def unpaired_frames(self, seq: str) -> dict[int, str]:
+        """Frames of ``seq`` that have only one of their two files: ``{frame: "image" | "sweep"}`` (the one missing)."""
+        images = self._scan_names(self.layout.image_dir(seq), self.layout.image_pattern(seq))
+        scans = self._scan_names(self.layout.scan_dir(seq), self.layout.scan_pattern(seq))
+        return {f: ("sweep" if f in images else "image") for f in sorted(set(images) ^ set(scans))}
+
     def index(self) -> list[tuple[str, int]]:
         """Every (sequence, frame) of the dataset, in iteration order."""
         return [(seq, f) for seq in self.sequences() for f in self.frames(seq)]

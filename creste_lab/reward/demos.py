@@ -29,8 +29,9 @@ import functools
 import logging
 import math
 import zlib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -46,6 +47,8 @@ from creste_lab.sim.scene import World
 from creste_lab.sim.world import build_world
 
 __all__ = [
+    "sequence_demo_set",
+    "concat_demo_sets",
     "DemoWindow",
     "DemoSet",
     "cached_world",
@@ -460,3 +463,59 @@ def balanced_resample(deviations_m: np.ndarray, rng: np.random.Generator, *, bin
         if extra > 0:
             idx.append(rng.choice(members, size=extra, replace=True))
     return np.concatenate(idx)
+
+
+def sequence_demo_set(root: str | Path, sequence: str, *, preset: str = "lab", frames: Sequence[int] | None = None, every: int = 5,
+                      features: Callable[[DemoWindow], Tensor] | None = None) -> DemoSet:  # fmt: skip
+    """Expert windows starting at ``frames`` (default: every ``every``-th frame) of a generated sequence.
+
+    The expert of a window is the recorded drive itself (the generator drives the expert path). Its
+    inputs are the ground-truth structured BEV of the sequence's world crop, or ``features(window)`` —
+    e.g. the perceptual encoder's ``y_bev`` of the window's first frame, cut to the reward grid — so a
+    reward can be trained on what the robot perceives.
+
+    Returns:
+        A :class:`DemoSet` whose keys are ``(sequence, frame)`` (as the inspector stores annotations).
+
+    Raises:
+        ValueError: no usable window.
+    """
+    from creste_lab.config import get_preset
+    from creste_lab.data.coda import CodaDataset
+    from creste_lab.reward.config import get_reward_preset, reward_grid
+    from creste_lab.sim.groundtruth import load_ground_truth
+
+    ds = CodaDataset(root)
+    gt = load_ground_truth(root, sequence)
+    traj = ds.poses(sequence)
+    poses = np.c_[traj.xyz_m[:, :2], traj.yaw_rad]
+    spec = reward_grid(get_preset(preset).bev)
+    cfg = get_reward_preset(preset).demos
+    starts = list(frames) if frames is not None else list(range(0, len(poses), every))
+    windows = []
+    for k in starts:
+        dev = chord_hausdorff_m(window_ego_xy(poses, k, cfg.horizon_poses))
+        w = make_window(sequence, ds.meta(sequence).get("area", "?"), poses, k, dev, cfg, spec.grid)
+        if w is not None:
+            windows.append(w)
+    if not windows:
+        raise ValueError(f"sequence_demo_set: no usable expert window in {root}/{sequence} at frames {starts}")
+    make = features if features is not None else (lambda w: world_bev_features(gt.world, w.pose_xyyaw, spec.grid))
+    feats = torch.stack([torch.as_tensor(make(w), dtype=torch.float32) for w in windows])
+    visits = torch.stack([rasterise_path(w.xy_ego, spec.grid, weighting="binary") for w in windows])
+    cost = torch.stack([torch.from_numpy(world_bev_cost(gt.world, w.pose_xyyaw, spec.grid)) for w in windows])
+    return DemoSet(spec, tuple(windows), feats, visits, torch.tensor([w.start_cell for w in windows]),
+                   torch.tensor([w.goal_cell for w in windows]), cost)  # fmt: skip
+
+
+def concat_demo_sets(sets: Sequence[DemoSet]) -> DemoSet:
+    """One :class:`DemoSet` of several on the same reward grid (windows in order)."""
+    if not sets:
+        raise ValueError("concat_demo_sets: no demo sets")
+    spec = sets[0].spec
+    for d in sets[1:]:
+        if d.spec != spec or d.features.shape[1] != sets[0].features.shape[1]:
+            raise ValueError("concat_demo_sets: demo sets differ in reward grid or feature channels")
+    return DemoSet(spec, tuple(w for d in sets for w in d.windows), torch.cat([d.features for d in sets]),
+                   torch.cat([d.expert_visits for d in sets]), torch.cat([d.start_cells for d in sets]),
+                   torch.cat([d.goal_cells for d in sets]), torch.cat([d.cost for d in sets]))  # fmt: skip

@@ -41,9 +41,9 @@ from creste_lab.sim.gps import simulate_gps
 from creste_lab.sim.render import render_camera, render_lidar, rig_transforms, scene_window
 from creste_lab.sim.scene import World
 from creste_lab.sim.world import build_world
-from creste_lab.types import Calibration, SensorFrame, Trajectory
+from creste_lab.types import Calibration, GpsFix, SensorFrame, Trajectory
 
-__all__ = ["GENERATOR_VERSION", "GenerateSpec", "SimulatedDrive", "plan_drive", "generate_sequence", "verify_manifest", "file_sha256"]
+__all__ = ["GENERATOR_VERSION", "GenerateSpec", "SimulatedDrive", "plan_drive", "render_frame", "simulated_gps", "generate_sequence", "verify_manifest", "file_sha256"]
 
 log = logging.getLogger(__name__)
 
@@ -155,6 +155,31 @@ def _crop_world(world: World, xy: np.ndarray, margin_m: float) -> dict[str, np.n
     return out
 
 
+def render_frame(drive: SimulatedDrive, k: int, calib: Calibration | None = None, gps: GpsFix | None = None):
+    """Render frame ``k`` of a drive: ``(SensorFrame, LidarRender, CameraRender)``, deterministic by seed.
+
+    The one rendering routine of the generator (files on disk) and of the live runtime source (in memory).
+    """
+    cfg, world, spec = drive.config, drive.world, drive.spec
+    t = float(drive.timestamps_s[k])
+    T_wl, T_lc = drive.rig(k)
+    boxes = drive.agents.boxes_at(t)
+    win = scene_window(world, T_wl[:2, 3], max(cfg.lidar.max_range_m, 40.0), boxes)
+    lid = render_lidar(win, T_wl, cfg.lidar, rng=_rng(spec.seed, k, _LIDAR))
+    cam = render_camera(win, world, T_wl @ T_lc, cfg.camera, rng=_rng(spec.seed, k, _CAMERA))
+    calib = drive.calibration() if calib is None else calib
+    frame = SensorFrame(spec.sequence, k, t, cam.image_rgb, lid.sweep[lid.valid], calib, T_wl, gps)
+    return frame, lid, cam
+
+
+def simulated_gps(drive: SimulatedDrive, trajectory: Trajectory | None = None) -> list[GpsFix]:
+    """The drive's noisy GPS fixes, one per frame (the generator's stream of the seed)."""
+    cfg = drive.config
+    traj = drive.trajectory() if trajectory is None else trajectory
+    return simulate_gps(traj.timestamps_s, traj.xyz_m, drive.world.geo, _rng(drive.spec.seed, 0, _GPS), sigma_m=cfg.sim.gps_sigma_m,
+                        correlation_s=cfg.sim.gps_correlation_s, vertical_sigma_m=cfg.sim.gps_vertical_sigma_m)  # fmt: skip
+
+
 def file_sha256(path: Path) -> str:
     """Hex sha256 of a file."""
     h = hashlib.sha256()
@@ -179,8 +204,7 @@ def generate_sequence(spec: GenerateSpec, out_root: str | Path, *, progress: boo
     traj = drive.trajectory()
     writer.write_poses(seq, traj)
     writer.write_timestamps(seq, traj.timestamps_s)
-    gps = simulate_gps(traj.timestamps_s, traj.xyz_m, world.geo, _rng(spec.seed, 0, _GPS), sigma_m=cfg.sim.gps_sigma_m,
-                       correlation_s=cfg.sim.gps_correlation_s, vertical_sigma_m=cfg.sim.gps_vertical_sigma_m)  # fmt: skip
+    gps = simulated_gps(drive, traj)
     writer.write_gps(seq, traj.timestamps_s, gps)
     geo = asdict(world.geo)
     writer.write_meta(seq, {"generator": "creste_lab.sim", "generator_version": GENERATOR_VERSION, "preset": spec.preset,
@@ -194,12 +218,7 @@ def generate_sequence(spec: GenerateSpec, out_root: str | Path, *, progress: boo
                                                       "poses_xyyaw": drive.poses_xyyaw, "timestamps_s": drive.timestamps_s}))  # fmt: skip
     atomic_write_bytes(gt / "agents.json", (json.dumps(drive.agents.state_dict(), indent=1, sort_keys=True) + "\n").encode())
     for k in tqdm(range(spec.num_frames), desc=f"render {spec.area}/{seq}", disable=not progress or None):
-        T_wl, T_lc = drive.rig(k)
-        boxes = drive.agents.boxes_at(float(traj.timestamps_s[k]))
-        win = scene_window(world, T_wl[:2, 3], max(cfg.lidar.max_range_m, 40.0), boxes)
-        lid = render_lidar(win, T_wl, cfg.lidar, rng=_rng(spec.seed, k, _LIDAR))
-        cam = render_camera(win, world, T_wl @ T_lc, cfg.camera, rng=_rng(spec.seed, k, _CAMERA))
-        frame = SensorFrame(seq, k, float(traj.timestamps_s[k]), cam.image_rgb, lid.sweep[lid.valid], calib, T_wl, gps[k])
+        frame, lid, cam = render_frame(drive, k, calib, gps[k])
         writer.write_frame(frame, raw_points=lid.sweep, image_format=spec.image_format)
         depth_mm = np.clip(np.rint(cam.depth_m * 1000.0), 0, 65535).astype(np.uint16)
         atomic_write_bytes(gt / "frames" / f"{k}.npz", npz_bytes({"camera_depth_mm": depth_mm, "camera_terrain": cam.terrain,

@@ -1,6 +1,6 @@
 """Close the loop from the UI: retrain the reward on a sequence with the counterfactuals a person drew.
 
-:func:`sequence_demo_set` turns a generated sequence (CODa layout + ``sim_gt``) into reward-training windows
+:func:`~creste_lab.reward.demos.sequence_demo_set` (re-exported here) turns a generated sequence (CODa layout + ``sim_gt``) into reward-training windows
 keyed exactly as the inspector stores annotations — ``(sequence, frame)`` — with ground-truth structured BEV
 inputs from the sequence's world crop. :func:`make_retrain` returns the function the inspector's "retrain"
 button calls: it trains the MS-FCN (Phase III α where the store has bad counterfactuals, plain MaxEnt where it
@@ -20,43 +20,11 @@ import torch
 from creste_lab.config import get_preset
 from creste_lab.data.coda import CodaDataset
 from creste_lab.geometry import BevGrid
+from creste_lab.reward.demos import sequence_demo_set
 
 __all__ = ["sequence_demo_set", "make_retrain", "reward_rgb"]
 
 log = logging.getLogger(__name__)
-
-
-def sequence_demo_set(root: str | Path, sequence: str, *, preset: str = "lab", frames: Sequence[int] | None = None, every: int = 5):
-    """Expert windows starting at ``frames`` (default: every ``every``-th frame) of a generated sequence.
-
-    Returns:
-        A :class:`~creste_lab.reward.demos.DemoSet` whose keys are ``(sequence, frame)``.
-    """
-    from creste_lab.reward.bev_inputs import world_bev_cost, world_bev_features
-    from creste_lab.reward.config import get_reward_preset, reward_grid
-    from creste_lab.reward.demos import DemoSet, chord_hausdorff_m, make_window, rasterise_path, window_ego_xy
-    from creste_lab.sim.groundtruth import load_ground_truth
-
-    ds = CodaDataset(root)
-    gt = load_ground_truth(root, sequence)
-    traj = ds.poses(sequence)
-    poses = np.c_[traj.xyz_m[:, :2], traj.yaw_rad]
-    spec = reward_grid(get_preset(preset).bev)
-    cfg = get_reward_preset(preset).demos
-    starts = list(frames) if frames is not None else list(range(0, len(poses), every))
-    windows = []
-    for k in starts:
-        dev = chord_hausdorff_m(window_ego_xy(poses, k, cfg.horizon_poses))
-        w = make_window(sequence, ds.meta(sequence).get("area", "?"), poses, k, dev, cfg, spec.grid)
-        if w is not None:
-            windows.append(w)
-    if not windows:
-        raise ValueError(f"sequence_demo_set: no usable expert window in {root}/{sequence} at frames {starts}")
-    feats = torch.stack([world_bev_features(gt.world, w.pose_xyyaw, spec.grid) for w in windows])
-    visits = torch.stack([rasterise_path(w.xy_ego, spec.grid, weighting="binary") for w in windows])
-    cost = torch.stack([torch.from_numpy(world_bev_cost(gt.world, w.pose_xyyaw, spec.grid)) for w in windows])
-    return DemoSet(spec, tuple(windows), feats, visits, torch.tensor([w.start_cell for w in windows]),
-                   torch.tensor([w.goal_cell for w in windows]), cost)  # fmt: skip
 
 
 def reward_rgb(reward: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:

@@ -1,0 +1,280 @@
+"""The deployed chain, one frame at a time: sensor frame → exported encoder → reward → cost map → arc → speed.
+
+:class:`CrestePipeline` holds the exported perception model (``creste_lab.encoder.export``), a reward
+checkpoint trained on that encoder's structured BEV (``creste_lab.reward.train.save_checkpoint``) and
+the navigator's local planner, and runs the named stages of one frame:
+
+1. ``preprocess`` — the contract check (:mod:`creste_lab.runtime.contract`), RGB to [0, 1], the
+   single-scan LiDAR depth image (nearest return per pixel, metres), the feature-grid ``p2p``; written
+   into buffers allocated once (no per-frame allocation of the large inputs);
+2. ``perception`` — Θ (``f_rgbd`` → lift-splat → ``f_bev``) → ``y_bev``;
+3. ``reward`` — the forward half of ``y_bev`` (:func:`~creste_lab.reward.bev_inputs.reward_input_from_bev`)
+   through the MS-FCN; no value iteration (that is training only);
+4. ``cost`` — ``normalise(−r)`` over the FOV (:func:`~creste_lab.planning.navigator.reward_to_cost`)
+   and the geometric obstacle check from the LiDAR (:func:`lidar_obstacles`, the paper's shared check);
+5. ``plan`` — 31 arcs scored on the cost map, 1-D time-optimal speed
+   (:func:`~creste_lab.planning.navigator.plan_step`).
+
+Precision ``bf16`` runs stages 2–3 under ``torch.autocast(dtype=bfloat16)`` (the AMX units of these CPUs);
+``channels_last`` converts the convolutional models and inputs; ``compile`` wraps them with
+``torch.compile`` (falling back to eager, with a warning, where the compiler is unavailable).
+Every stage's wall time is recorded per frame (:class:`FrameResult.latency_ms`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from creste_lab.config import PipelineConfig
+from creste_lab.geometry import BevGrid, project_lidar_to_image
+from creste_lab.planning.navigator import CostMap, NavCommand, NavigatorConfig, plan_step, reward_to_cost
+from creste_lab.runtime.contract import check_frame
+from creste_lab.sim.cost import OBSTACLE_HEIGHT_M
+from creste_lab.types import SensorFrame
+
+__all__ = ["RuntimeConfig", "FrameResult", "CrestePipeline", "lidar_obstacles", "STAGES"]
+
+log = logging.getLogger(__name__)
+
+STAGES = ("preprocess", "perception", "reward", "cost", "plan")
+"""The timed stages of one frame, in order."""
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """How the chain runs."""
+
+    device: str = "cpu"
+    """``"cpu"`` or ``"cuda"`` (``"cuda:N"``)."""
+    precision: str = "fp32"
+    """``"fp32"`` or ``"bf16"`` (autocast of perception and reward)."""
+    channels_last: bool = False
+    """NHWC memory format for the convolutional models."""
+    compile: bool = False
+    """``torch.compile`` the encoder and the reward network."""
+    threads: int | None = None
+    """``torch.set_num_threads`` (``None``: leave torch's default)."""
+    max_cost: float = 1.0
+    """Clamp of the normalised learned cost (the reference's runtime uses 244/255)."""
+    allow_new_calibration: bool = False
+    """Accept a LiDAR → camera mounting that differs from the contract's (same intrinsics)."""
+    obstacle_min_m: float = OBSTACLE_HEIGHT_M
+    """LiDAR points higher than this above the ground plane are obstacles (the simulated operator's threshold)."""
+    obstacle_max_m: float = 1.5
+    """…up to this height (overhangs above the robot are not)."""
+
+    def __post_init__(self) -> None:
+        if self.precision not in ("fp32", "bf16"):
+            raise ValueError(f"RuntimeConfig.precision must be 'fp32' or 'bf16', got {self.precision!r}")
+        if not (self.device == "cpu" or self.device.startswith("cuda")):
+            raise ValueError(f"RuntimeConfig.device must be 'cpu' or 'cuda[:N]', got {self.device!r}")
+        if not 0 < self.max_cost <= 1:
+            raise ValueError(f"RuntimeConfig.max_cost must be in (0, 1], got {self.max_cost}")
+        if not 0 <= self.obstacle_min_m < self.obstacle_max_m:
+            raise ValueError("RuntimeConfig: need 0 <= obstacle_min_m < obstacle_max_m")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"RuntimeConfig.threads must be >= 1, got {self.threads}")
+
+
+@dataclass(frozen=True, eq=False)
+class FrameResult:
+    """Everything the chain produced for one frame."""
+
+    sequence: str
+    frame: int
+    timestamp_s: float
+    reward: np.ndarray
+    """(Hr, Wr) float32 reward on the reward grid (forward half)."""
+    cost_map: CostMap
+    """Cost in [0, 1] and the LiDAR lethal mask on the reward grid."""
+    command: NavCommand
+    """The arc and speed command."""
+    latency_ms: dict[str, float] = field(default_factory=dict)
+    """Wall time of each of :data:`STAGES`, milliseconds."""
+
+    @property
+    def total_ms(self) -> float:
+        """Sum of the stage latencies."""
+        return float(sum(self.latency_ms.values()))
+
+
+def lidar_obstacles(points: np.ndarray, grid: BevGrid, lidar_height_m: float, min_m: float = OBSTACLE_HEIGHT_M, max_m: float = 1.5) -> np.ndarray:
+    """(H, W) bool cells holding a LiDAR return between ``min_m`` and ``max_m`` above the ground plane.
+
+    The ground is the plane ``z = −lidar_height_m`` of the LiDAR frame (a flat-ground check like the
+    paper's planner's; curbs below ``min_m`` pass, as do overhangs above ``max_m``).
+
+    Example:
+        >>> g = BevGrid.centred(10, 10, 1.0)
+        >>> pts = np.array([[2.0, 0.0, -0.2, 0], [3.0, 1.0, -0.74, 0], [4.0, 0.0, 2.0, 0]], np.float32)
+        >>> int(lidar_obstacles(pts, g, 0.75).sum())
+        1
+    """
+    p = np.asarray(points)
+    h = p[:, 2] + lidar_height_m
+    keep = (h > min_m) & (h < max_m)
+    out = np.zeros(grid.shape, bool)
+    ij, inside = grid.world_to_index(p[keep, :2].astype(np.float64))
+    ij = ij[inside]
+    out[ij[:, 0], ij[:, 1]] = True
+    return out
+
+
+def _autocast(cfg: RuntimeConfig):
+    if cfg.precision == "bf16":
+        return torch.autocast(device_type="cuda" if cfg.device.startswith("cuda") else "cpu", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+class CrestePipeline:
+    """The deployed chain (module docstring). Build it with :meth:`from_exports`.
+
+    Args:
+        encoder: the exported :class:`~creste_lab.encoder.model.CresteEncoder` (eval mode).
+        contract: its input contract.
+        reward: the MS-FCN reward network reading the encoder's ``y_bev``.
+        pipeline: the pipeline preset the encoder was exported for.
+        config: runtime settings.
+        navigator: planner settings.
+    """
+
+    def __init__(self, encoder: torch.nn.Module, contract: dict, reward: torch.nn.Module, pipeline: PipelineConfig,
+                 config: RuntimeConfig = RuntimeConfig(), navigator: NavigatorConfig = NavigatorConfig()) -> None:  # fmt: skip
+        from creste_lab.planning.arcs import make_arcs
+        from creste_lab.reward.config import reward_grid
+
+        self.config, self.pipeline, self.contract, self.navigator = config, pipeline, contract, navigator
+        if config.threads is not None:
+            torch.set_num_threads(config.threads)
+        self.device = torch.device(config.device)
+        self.spec = reward_grid(pipeline.bev)
+        n_out = len(contract["outputs"]["y_bev"])
+        if getattr(reward, "in_channels", n_out) != n_out:
+            raise ValueError(
+                f"the reward network reads {reward.in_channels} channels but the encoder's y_bev has {n_out} "
+                f"({contract['outputs']['y_bev'][0]}…): train the reward on this encoder's output"
+            )
+        fmt = torch.channels_last if config.channels_last else torch.contiguous_format
+        self.encoder = encoder.eval().to(self.device, memory_format=fmt)
+        self.reward_net = reward.eval().to(self.device, memory_format=fmt)
+        self._encoder_fn, self._reward_fn = self.encoder, self.reward_net
+        if config.compile:
+            try:
+                self._encoder_fn = torch.compile(self.encoder.rgbd)  # the CNN trunk; the splat's sparse ops stay eager
+                self._reward_fn = torch.compile(self.reward_net)
+            except Exception as e:  # pragma: no cover - depends on the toolchain
+                log.warning("torch.compile unavailable (%s); running eager", e)
+                self._encoder_fn, self._reward_fn = self.encoder, self.reward_net
+        self.fov = self.spec.fov_mask()
+        self.arcs = make_arcs(navigator.arcs)
+        cam = pipeline.camera
+        self._rgb = torch.zeros(1, 3, cam.height_px, cam.width_px, device=self.device)
+        self._depth = torch.zeros(1, 1, cam.height_px, cam.width_px, device=self.device)
+        self._p2p = torch.zeros(1, 4, 4, device=self.device)
+        self._p2p_key: bytes | None = None
+
+    @classmethod
+    def from_exports(cls, encoder_dir: str | Path, reward_dir: str | Path, config: RuntimeConfig = RuntimeConfig(),
+                     navigator: NavigatorConfig = NavigatorConfig()) -> CrestePipeline:  # fmt: skip
+        """Load an encoder export folder and a reward checkpoint folder."""
+        from creste_lab.encoder.export import load_exported
+        from creste_lab.reward.train import load_checkpoint
+
+        encoder, contract = load_exported(encoder_dir)
+        rec = json.loads((Path(encoder_dir) / "contract.json").read_text())
+        return cls(encoder, contract, load_checkpoint(Path(reward_dir)), PipelineConfig.from_dict(rec["pipeline"]), config, navigator)
+
+    # ---- stages ---------------------------------------------------------------------------
+
+    def preprocess(self, frame: SensorFrame) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Contract check, then the model inputs in the pipeline's reused buffers.
+
+        Raises:
+            ContractError: the frame does not fit the exported model.
+        """
+        from creste_lab.encoder.model import feature_p2p
+
+        check_frame(frame, self.contract, allow_new_calibration=self.config.allow_new_calibration)
+        c = frame.calib
+        img = torch.from_numpy(frame.image_rgb).permute(2, 0, 1)
+        self._rgb[0].copy_(img).div_(255.0)
+        dep = project_lidar_to_image(frame.points_lidar[:, :3], c.K, c.T_rect_lidar, c.height_px, c.width_px, occlusion_window_px=2).depth_m
+        self._depth[0, 0].copy_(torch.from_numpy(dep))
+        key = c.K.tobytes() + c.T_cam_lidar.tobytes()
+        if key != self._p2p_key:
+            self._p2p[0].copy_(torch.from_numpy(feature_p2p(c, int(self.contract["p2p"]["feature_downsample"]))))
+            self._p2p_key = key
+        rgb, depth = self._rgb, self._depth
+        if self.config.channels_last:
+            rgb, depth = rgb.contiguous(memory_format=torch.channels_last), depth.contiguous(memory_format=torch.channels_last)
+        return rgb, depth, self._p2p
+
+    def perceive(self, rgb: torch.Tensor, depth: torch.Tensor, p2p: torch.Tensor) -> torch.Tensor:
+        """(1, C, rows, cols) float32 ``y_bev``."""
+        with torch.inference_mode(), _autocast(self.config):
+            if self._encoder_fn is self.encoder:
+                y = self.encoder(rgb, depth, p2p).y_bev
+            else:  # compiled trunk, eager splat and BEV net
+                enc = self.encoder
+                out = self._encoder_fn(rgb, depth)
+                feats, dens = enc.splat(out, out.features, p2p.to(out.features.dtype))
+                y = enc.bev_net(feats).y_bev
+        return y.float()
+
+    def reward(self, y_bev: torch.Tensor) -> np.ndarray:
+        """(Hr, Wr) float32 reward of the forward half of ``y_bev``."""
+        from creste_lab.reward.bev_inputs import reward_input_from_bev
+
+        x = reward_input_from_bev(y_bev, self.spec)
+        if self.config.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        with torch.inference_mode(), _autocast(self.config):
+            r = self._reward_fn(x)
+        return r.float().reshape(r.shape[-2:]).cpu().numpy()
+
+    def cost(self, reward: np.ndarray, frame: SensorFrame) -> CostMap:
+        """Normalised inverted reward over the FOV + LiDAR obstacles, on the reward grid."""
+        cost = reward_to_cost(reward, self.fov, max_cost=self.config.max_cost)
+        lethal = lidar_obstacles(frame.points_lidar, self.spec.grid, self.pipeline.rig.lidar_height_m,
+                                 self.config.obstacle_min_m, self.config.obstacle_max_m)  # fmt: skip
+        return CostMap(cost, lethal, self.spec.grid)
+
+    def plan(self, cost_map: CostMap, carrot_xy: np.ndarray, v_now: float, goal_distance_m: float | None = None) -> NavCommand:
+        """The arc and the speed."""
+        return plan_step(cost_map, carrot_xy, v_now, goal_distance_m=goal_distance_m, arcs=self.arcs, config=self.navigator)
+
+    def step(self, frame: SensorFrame, carrot_xy: np.ndarray | None = None, v_now: float = 0.0,
+             goal_distance_m: float | None = None) -> FrameResult:  # fmt: skip
+        """Run every stage on one frame (carrot default: 6 m straight ahead).
+
+        Raises:
+            ContractError: from :meth:`preprocess`.
+        """
+        carrot = np.array([self.navigator.global_planner.carrot_radius_m, 0.0]) if carrot_xy is None else np.asarray(carrot_xy, float)
+        lat: dict[str, float] = {}
+        sync = torch.cuda.synchronize if self.device.type == "cuda" else (lambda: None)
+        t0 = time.perf_counter()
+        inputs = self.preprocess(frame)
+        sync()
+        t1 = time.perf_counter()
+        y = self.perceive(*inputs)
+        sync()
+        t2 = time.perf_counter()
+        r = self.reward(y)
+        t3 = time.perf_counter()
+        cm = self.cost(r, frame)
+        t4 = time.perf_counter()
+        cmd = self.plan(cm, carrot, max(float(v_now), 0.0), goal_distance_m)
+        t5 = time.perf_counter()
+        for name, a, b in zip(STAGES, (t0, t1, t2, t3, t4), (t1, t2, t3, t4, t5)):
+            lat[name] = (b - a) * 1e3
+        return FrameResult(frame.sequence, frame.frame, frame.timestamp_s, r.astype(np.float32), cm, cmd, lat)
+
