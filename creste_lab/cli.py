@@ -12,6 +12,8 @@
     creste-lab counterfactuals [--checkpoint]   Phase II: roll out, select, generate and annotate candidates
     creste-lab active-learning                  Phases I–III end to end
     creste-lab eval-reward --checkpoint DIR     expert match, ranking accuracy, regret on held-out areas
+    creste-lab run [--source coda|bag|live]     the deployed chain per frame: cost maps, arcs, commands, latency
+    creste-lab train-runtime-weights            the runtime reward on the encoder's output (the shipped lab weights)
 """
 
 from __future__ import annotations
@@ -157,6 +159,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "counterfactuals": ("creste_lab.reward.commands", "counterfactuals"),
     "active-learning": ("creste_lab.reward.commands", "active_learning"),
     "eval-reward": ("creste_lab.reward.commands", "eval_reward"),
+    "run": ("creste_lab.runtime.commands", "run"),
+    "train-runtime-weights": ("creste_lab.runtime.commands", "train_runtime_weights"),
     "sim generate": ("creste_lab.cli", "sim_generate"),
     "sim verify": ("creste_lab.cli", "sim_verify"),
     "sim areas": ("creste_lab.cli", "sim_areas"),

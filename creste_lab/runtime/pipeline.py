@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from creste_lab.config import PipelineConfig
-from creste_lab.geometry import BevGrid, project_lidar_to_image
+from creste_lab.geometry import BevGrid
 from creste_lab.planning.navigator import CostMap, NavCommand, NavigatorConfig, plan_step, reward_to_cost
 from creste_lab.runtime.contract import check_frame
 from creste_lab.sim.cost import OBSTACLE_HEIGHT_M
@@ -140,13 +140,14 @@ class CrestePipeline:
     Args:
         encoder: the exported :class:`~creste_lab.encoder.model.CresteEncoder` (eval mode).
         contract: its input contract.
-        reward: the MS-FCN reward network reading the encoder's ``y_bev``.
+        reward: the MS-FCN reward network reading the encoder's ``y_bev`` (``None``: perception only,
+            e.g. to compute the features a reward is trained on).
         pipeline: the pipeline preset the encoder was exported for.
         config: runtime settings.
         navigator: planner settings.
     """
 
-    def __init__(self, encoder: torch.nn.Module, contract: dict, reward: torch.nn.Module, pipeline: PipelineConfig,
+    def __init__(self, encoder: torch.nn.Module, contract: dict, reward: torch.nn.Module | None, pipeline: PipelineConfig,
                  config: RuntimeConfig = RuntimeConfig(), navigator: NavigatorConfig = NavigatorConfig()) -> None:  # fmt: skip
         from creste_lab.planning.arcs import make_arcs
         from creste_lab.reward.config import reward_grid
@@ -157,16 +158,16 @@ class CrestePipeline:
         self.device = torch.device(config.device)
         self.spec = reward_grid(pipeline.bev)
         n_out = len(contract["outputs"]["y_bev"])
-        if getattr(reward, "in_channels", n_out) != n_out:
+        if reward is not None and getattr(reward, "in_channels", n_out) != n_out:
             raise ValueError(
                 f"the reward network reads {reward.in_channels} channels but the encoder's y_bev has {n_out} "
                 f"({contract['outputs']['y_bev'][0]}…): train the reward on this encoder's output"
             )
         fmt = torch.channels_last if config.channels_last else torch.contiguous_format
         self.encoder = encoder.eval().to(self.device, memory_format=fmt)
-        self.reward_net = reward.eval().to(self.device, memory_format=fmt)
+        self.reward_net = None if reward is None else reward.eval().to(self.device, memory_format=fmt)
         self._encoder_fn, self._reward_fn = self.encoder, self.reward_net
-        if config.compile:
+        if config.compile and reward is not None:
             try:
                 self._encoder_fn = torch.compile(self.encoder.rgbd)  # the CNN trunk; the splat's sparse ops stay eager
                 self._reward_fn = torch.compile(self.reward_net)
@@ -201,13 +202,13 @@ class CrestePipeline:
             ContractError: the frame does not fit the exported model.
         """
         from creste_lab.encoder.model import feature_p2p
+        from creste_lab.encoder.targets import sparse_depth_image
 
         check_frame(frame, self.contract, allow_new_calibration=self.config.allow_new_calibration)
         c = frame.calib
         img = torch.from_numpy(frame.image_rgb).permute(2, 0, 1)
         self._rgb[0].copy_(img).div_(255.0)
-        dep = project_lidar_to_image(frame.points_lidar[:, :3], c.K, c.T_rect_lidar, c.height_px, c.width_px, occlusion_window_px=2).depth_m
-        self._depth[0, 0].copy_(torch.from_numpy(dep))
+        self._depth[0, 0].copy_(torch.from_numpy(sparse_depth_image(frame)))
         key = c.K.tobytes() + c.T_cam_lidar.tobytes()
         if key != self._p2p_key:
             self._p2p[0].copy_(torch.from_numpy(feature_p2p(c, int(self.contract["p2p"]["feature_downsample"]))))
@@ -233,6 +234,8 @@ class CrestePipeline:
         """(Hr, Wr) float32 reward of the forward half of ``y_bev``."""
         from creste_lab.reward.bev_inputs import reward_input_from_bev
 
+        if self._reward_fn is None:
+            raise RuntimeError("CrestePipeline: built without a reward network (perception only)")
         x = reward_input_from_bev(y_bev, self.spec)
         if self.config.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)

@@ -43,7 +43,7 @@ from creste_lab.sim.scene import World
 from creste_lab.sim.world import build_world
 from creste_lab.types import Calibration, GpsFix, SensorFrame, Trajectory
 
-__all__ = ["GENERATOR_VERSION", "GenerateSpec", "SimulatedDrive", "plan_drive", "render_frame", "simulated_gps", "generate_sequence", "verify_manifest", "file_sha256"]
+__all__ = ["GENERATOR_VERSION", "GenerateSpec", "SimulatedDrive", "plan_drive", "render_frame", "render_sensors", "simulated_gps", "generate_sequence", "verify_manifest", "file_sha256"]
 
 log = logging.getLogger(__name__)
 
@@ -160,16 +160,28 @@ def render_frame(drive: SimulatedDrive, k: int, calib: Calibration | None = None
 
     The one rendering routine of the generator (files on disk) and of the live runtime source (in memory).
     """
-    cfg, world, spec = drive.config, drive.world, drive.spec
+    spec = drive.spec
     t = float(drive.timestamps_s[k])
-    T_wl, T_lc = drive.rig(k)
-    boxes = drive.agents.boxes_at(t)
-    win = scene_window(world, T_wl[:2, 3], max(cfg.lidar.max_range_m, 40.0), boxes)
-    lid = render_lidar(win, T_wl, cfg.lidar, rng=_rng(spec.seed, k, _LIDAR))
-    cam = render_camera(win, world, T_wl @ T_lc, cfg.camera, rng=_rng(spec.seed, k, _CAMERA))
+    T_wl, lid, cam = render_sensors(drive.world, drive.agents, drive.poses_xyyaw[k], t, drive.config, spec.seed, k)
     calib = drive.calibration() if calib is None else calib
     frame = SensorFrame(spec.sequence, k, t, cam.image_rgb, lid.sweep[lid.valid], calib, T_wl, gps)
     return frame, lid, cam
+
+
+def render_sensors(world: World, agents: AgentSet | None, pose_xyyaw: np.ndarray, t_s: float, cfg: PipelineConfig, seed: int, k: int):
+    """Camera and LiDAR of the rig at a robot pose ``(x, y, yaw)`` and time: ``(T_world_lidar, LidarRender, CameraRender)``.
+
+    The noise of render ``k`` comes from the ``(seed, k)`` streams, so a closed-loop caller that numbers
+    its renders gets reproducible sensors.
+    """
+    x, y, yaw = (float(v) for v in pose_xyyaw)
+    z = float(world.sample("ground_m", np.array([x, y]), fill=0.0))
+    T_wl, T_lc = rig_transforms((x, y), yaw, z, cfg.rig)
+    boxes = agents.boxes_at(float(t_s)) if agents is not None else []
+    win = scene_window(world, T_wl[:2, 3], max(cfg.lidar.max_range_m, 40.0), boxes)
+    lid = render_lidar(win, T_wl, cfg.lidar, rng=_rng(seed, k, _LIDAR))
+    cam = render_camera(win, world, T_wl @ T_lc, cfg.camera, rng=_rng(seed, k, _CAMERA))
+    return T_wl, lid, cam
 
 
 def simulated_gps(drive: SimulatedDrive, trajectory: Trajectory | None = None) -> list[GpsFix]:

@@ -1,0 +1,124 @@
+"""The whole chain in the loop: closed-loop missions whose cost maps come from rendered sensors through the runtime.
+
+:class:`SensorLoopCost` is a :class:`~creste_lab.planning.navigator.CostSource` for
+:func:`creste_lab.eval.mission.run_mission`: every ``period_ticks`` control ticks it renders the
+camera and the LiDAR of the embedded world at the robot's true pose (moving agents included), runs
+:class:`~creste_lab.runtime.pipeline.CrestePipeline`'s stages (contract check → encoder → reward → cost
+→ LiDAR obstacles) and keeps the cost map; in the ticks between, the last map is re-expressed in the
+robot's current ego frame (ego-motion compensation, nearest cell; cells it never saw read as
+unknown, cost 1). Perception at 2 Hz (``period_ticks = 5`` at 10 Hz control) is what a CPU affords;
+the arcs are still re-planned every tick.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from creste_lab.planning.navigator import CostMap
+from creste_lab.runtime.pipeline import CrestePipeline
+from creste_lab.types import SensorFrame
+
+__all__ = ["SensorLoopCost", "warp_cost_map"]
+
+
+def warp_cost_map(cm: CostMap, pose_then: np.ndarray, pose_now: np.ndarray) -> CostMap:
+    """Re-express a cost map seen at world pose ``(x, y, yaw)`` ``pose_then`` in the ego frame at ``pose_now``.
+
+    Example:
+        >>> from creste_lab.geometry import BevGrid
+        >>> g = BevGrid.centred(4, 4, 1.0)
+        >>> c = np.zeros(g.shape, np.float32); c[0, 1] = 0.5   # the cell 1.5 m ahead, 0.5 m left
+        >>> w = warp_cost_map(CostMap(c, np.zeros(g.shape, bool), g), np.zeros(3), np.array([1.0, 0.0, 0.0]))
+        >>> float(w.cost[1, 1]), float(w.cost[0, 1])   # now 0.5 m ahead; the far row was never seen
+        (0.5, 1.0)
+    """
+    g = cm.grid
+    xy = g.cell_centres().reshape(-1, 2)
+    x1, y1, t1 = (float(v) for v in pose_now)
+    x0, y0, t0 = (float(v) for v in pose_then)
+    c1, s1 = math.cos(t1), math.sin(t1)
+    wx, wy = x1 + c1 * xy[:, 0] - s1 * xy[:, 1], y1 + s1 * xy[:, 0] + c1 * xy[:, 1]
+    c0, s0 = math.cos(t0), math.sin(t0)
+    dx, dy = wx - x0, wy - y0
+    old = np.stack([c0 * dx + s0 * dy, -s0 * dx + c0 * dy], 1)
+    ij, inside = g.world_to_index(old)
+    cost = np.ones(len(xy), np.float32)
+    lethal = np.zeros(len(xy), bool)
+    ij = ij[inside]
+    cost[inside] = cm.cost[ij[:, 0], ij[:, 1]]
+    lethal[inside] = cm.lethal[ij[:, 0], ij[:, 1]]
+    return CostMap(cost.reshape(g.shape), lethal.reshape(g.shape), g)
+
+
+@dataclass(eq=False)
+class SensorLoopCost:
+    """Rendered sensors → runtime chain → cost map, every ``period_ticks`` ticks (module docstring)."""
+
+    pipeline: CrestePipeline
+    """The deployed chain (its preset's sensors are rendered)."""
+    world: object
+    """The :class:`~creste_lab.sim.scene.World` the robot drives in."""
+    agents: object | None = None
+    """The :class:`~creste_lab.sim.agents.AgentSet` (rendered and seen by the LiDAR), or ``None``."""
+    period_ticks: int = 5
+    """Perceive every this many calls."""
+    seed: int = 0
+    """Sensor-noise seed of the renders."""
+    reperceive_jump_m: float = 2.0
+    """Perceive at once when the robot moved farther than this since the last perception (an operator reset)."""
+    latency_ms: list[dict[str, float]] = field(default_factory=list, init=False)
+    """Stage latencies of every perception."""
+    _last: tuple[CostMap, np.ndarray] | None = field(default=None, init=False, repr=False)
+    _calls: int = field(default=0, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.period_ticks < 1:
+            raise ValueError(f"SensorLoopCost.period_ticks must be >= 1, got {self.period_ticks}")
+        from creste_lab.geometry import intrinsics_from_fov, se3_inverse
+        from creste_lab.sim.render import rig_transforms
+        from creste_lab.types import Calibration
+
+        self.grid = self.pipeline.spec.grid
+        cfg = self.pipeline.pipeline
+        _, T_lc = rig_transforms((0.0, 0.0), 0.0, 0.0, cfg.rig)
+        c = cfg.camera
+        self.calib = Calibration(intrinsics_from_fov(c.width_px, c.height_px, c.hfov_deg), c.width_px, c.height_px, se3_inverse(T_lc))
+
+    def perceive(self, t_s: float, pose: np.ndarray) -> CostMap:
+        """Render at ``pose`` and run the chain's perception stages; returns the cost map."""
+        import time
+
+        from creste_lab.sim.generate import render_sensors
+
+        k = len(self.latency_ms)
+        t0 = time.perf_counter()
+        T_wl, lid, cam = render_sensors(self.world, self.agents, pose, t_s, self.pipeline.pipeline, self.seed, k)
+        frame = SensorFrame("loop", k, float(t_s), cam.image_rgb, lid.sweep[lid.valid], self.calib, T_wl)
+        t1 = time.perf_counter()
+        p = self.pipeline
+        inputs = p.preprocess(frame)
+        t2 = time.perf_counter()
+        y = p.perceive(*inputs)
+        t3 = time.perf_counter()
+        r = p.reward(y)
+        t4 = time.perf_counter()
+        cm = p.cost(r, frame)
+        t5 = time.perf_counter()
+        self.latency_ms.append({"render": (t1 - t0) * 1e3, "preprocess": (t2 - t1) * 1e3, "perception": (t3 - t2) * 1e3,
+                                "reward": (t4 - t3) * 1e3, "cost": (t5 - t4) * 1e3})  # fmt: skip
+        return cm
+
+    def __call__(self, frame) -> CostMap:
+        """The cost map at a :class:`~creste_lab.eval.costs.SimFrame` (true pose and time)."""
+        pose = np.array([frame.x_m, frame.y_m, frame.yaw_rad])
+        jumped = self._last is not None and float(np.hypot(*(pose[:2] - self._last[1][:2]))) > self.reperceive_jump_m
+        if self._last is None or jumped or self._calls % self.period_ticks == 0:
+            self._last = (self.perceive(frame.t_s, pose), pose)
+            out = self._last[0]
+        else:
+            out = warp_cost_map(self._last[0], self._last[1], pose)
+        self._calls += 1
+        return out

@@ -1,0 +1,149 @@
+"""CLI-facing functions of the runtime: ``creste-lab run`` and ``creste-lab train-runtime-weights``."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Literal
+
+__all__ = ["run", "train_runtime_weights"]
+
+log = logging.getLogger(__name__)
+
+
+def run(
+    source: Literal["coda", "bag", "live"] = "coda",
+    path: Path | None = None,
+    out: Path = Path("creste_lab_outputs/run"),
+    encoder: Path | None = None,
+    reward: Path | None = None,
+    device: str = "cpu",
+    precision: Literal["fp32", "bf16"] = "fp32",
+    channels_last: bool = False,
+    compile: bool = False,
+    threads: int | None = None,
+    sequences: list[str] | None = None,
+    max_frames: int | None = None,
+    area: str = "kamppi",
+    num_frames: int = 80,
+    seed: int = 0,
+    mcap: bool = False,
+    allow_new_calibration: bool = False,
+    progress: bool = True,
+) -> None:
+    """Run the deployed chain over recorded or live frames: cost maps, arcs, commands and a latency report.
+
+    Args:
+        source: ``coda`` (a CODa-layout folder; default the bundled sample), ``bag`` (a ROS1 ``.bag`` or
+            ROS2 bag folder, topics of :class:`creste_lab.runtime.bag.BagTopics`) or ``live`` (the embedded
+            world rendered on the fly).
+        path: the folder or bag (``coda``: default the bundled sample).
+        out: output folder (``frames/``, ``commands.csv``, ``report.json``, ``run.mcap``).
+        encoder: an encoder export folder (default: the shipped lab weights).
+        reward: a reward checkpoint folder trained on that encoder (default: the shipped lab weights).
+        device: ``cpu`` or ``cuda``.
+        precision: ``fp32`` or ``bf16``.
+        channels_last: NHWC convolutions.
+        compile: ``torch.compile`` the CNN trunk and the reward.
+        threads: torch threads (default: torch's).
+        sequences: only these sequences (``coda``).
+        max_frames: stop after this many items.
+        area: map area (``live``).
+        num_frames: frames to render (``live``).
+        seed: seed of the live drive.
+        mcap: also write ``run.mcap``.
+        allow_new_calibration: accept a LiDAR–camera mounting different from the export's.
+        progress: a progress bar.
+    """
+    import itertools
+
+    from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
+    from creste_lab.runtime.runner import PathGuidance, run_stream
+    from creste_lab.runtime.sources import coda_frames, live_frames
+    from creste_lab.runtime.weights import lab_weights
+
+    cfg = RuntimeConfig(device=device, precision=precision, channels_last=channels_last, compile=compile, threads=threads,
+                        allow_new_calibration=allow_new_calibration)  # fmt: skip
+    pipe = CrestePipeline.from_exports(encoder or lab_weights("encoder"), reward or lab_weights("reward"), cfg)
+    guidance, total = None, None
+    if source == "coda":
+        from creste_lab.data.coda import CodaDataset
+        from creste_lab.data.samples import sample_root
+
+        root = path or sample_root()
+        ds = CodaDataset(root)
+        seqs = sequences or ds.sequences()
+        items = coda_frames(root, seqs)
+        total = sum(len(ds.frames(s)) for s in seqs)
+        if len(seqs) == 1:
+            guidance = PathGuidance(ds.poses(seqs[0]).xyz_m[:, :2])
+    elif source == "bag":
+        from creste_lab.runtime.bag import bag_frames
+
+        if path is None:
+            raise SystemExit("creste-lab run --source bag needs --path BAG")
+        items = bag_frames(path)
+    else:
+        from creste_lab.sim.generate import GenerateSpec, plan_drive
+
+        drive = plan_drive(GenerateSpec(preset=pipe.pipeline.name, area=area, seed=seed, num_frames=num_frames))
+        guidance = PathGuidance(drive.expert_xy)
+        items, total = live_frames(area, preset=pipe.pipeline.name, seed=seed, num_frames=num_frames), num_frames
+    if max_frames is not None:
+        items = itertools.islice(items, max_frames)
+        total = min(total, max_frames) if total else max_frames
+    rep = run_stream(items, pipe, out, guidance=guidance, mcap=mcap, progress=progress, total=total)
+    print(f"{rep.processed} frames processed, {len(rep.skipped)} skipped → {out}")
+    for name, s in rep.latency_ms.items():
+        print(f"{name:>12}: median {s['median']:8.2f} ms   p90 {s['p90']:8.2f} ms")
+    print(f"{'rate':>12}: {rep.frame_rate_hz:.2f} Hz ({precision}, {device})")
+
+
+def train_runtime_weights(
+    out: Path = Path("creste_lab_outputs/runtime_weights"),
+    encoder: Path | None = None,
+    data: list[Path] | None = None,
+    heldout: list[Path] | None = None,
+    every: int = 2,
+    seed: int = 0,
+    quick: bool | None = None,
+    install: bool = False,
+    progress: bool = True,
+) -> None:
+    """Reproduce the shipped lab weights' reward half: train the runtime reward on an encoder's output.
+
+    The encoder half is ``creste-lab train-encoder`` (see ``creste_lab/weights/lab/provenance.json``
+    for the exact commands); this trains Phase I and Phases II–III on the encoder's ``y_bev`` of every
+    sequence in ``data`` and, with ``--install``, packs encoder + rewards into ``creste_lab/weights/lab``.
+
+    Args:
+        out: output folder.
+        encoder: encoder export folder (default: the shipped one).
+        data: generated dataset roots (every sequence in each is used; default: the bundled sample).
+        heldout: generated dataset roots scored after training.
+        every: a window starts at every ``every``-th frame.
+        seed: seed.
+        quick: quick settings (default: follow ``CRESTE_LAB_FAST``).
+        install: copy the result (encoder in fp16) into the package's ``weights/lab``.
+        progress: progress bars.
+    """
+    import shutil
+
+    from creste_lab.data.coda import CodaDataset
+    from creste_lab.data.samples import sample_root
+    from creste_lab.runtime.weights import WEIGHTS_ROOT, lab_weights, pack_export, train_runtime_reward
+
+    enc = encoder or lab_weights("encoder")
+    pairs = [(r, s) for r in (data or [sample_root()]) for s in CodaDataset(r).sequences()]
+    held = [(r, s) for r in (heldout or []) for s in CodaDataset(r).sequences()]
+    rep = train_runtime_reward(enc, pairs, out, every=every, seed=seed, quick=quick, heldout=held, progress=progress)
+    print(json.dumps(rep, indent=1))
+    if install:
+        dst = WEIGHTS_ROOT / "lab"
+        if Path(enc).resolve() != (dst / "encoder").resolve():
+            pack_export(enc, dst / "encoder")
+        for part in ("reward", "reward_nocf"):
+            shutil.rmtree(dst / part, ignore_errors=True)
+            shutil.copytree(Path(out) / part, dst / part)
+        log.info("installed the lab weights into %s", dst)

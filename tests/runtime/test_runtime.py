@@ -1,0 +1,257 @@
+"""The deployed chain: equal to the library's step-by-step outputs, bags, contracts, bad input, outputs."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from creste_lab.data.coda import CodaDataset
+from creste_lab.data.npz import load_npz
+from creste_lab.data.samples import SAMPLE_SEQUENCE, sample_root
+from creste_lab.encoder.export import load_exported
+from creste_lab.encoder.model import feature_p2p
+from creste_lab.encoder.targets import sparse_depth_image
+from creste_lab.planning.navigator import plan_step, reward_to_cost
+from creste_lab.reward.bev_inputs import reward_input_from_bev
+from creste_lab.reward.config import reward_grid
+from creste_lab.reward.train import load_checkpoint
+from creste_lab.runtime import ContractError, CrestePipeline, PathGuidance, RuntimeConfig, Skipped, coda_frames, run_stream
+from creste_lab.runtime.bag import BagError, bag_frames, write_bag
+from creste_lab.runtime.closed_loop import warp_cost_map
+from creste_lab.runtime.contract import check_frame
+from creste_lab.types import Calibration, SensorFrame
+
+FRAMES = [0, 1, 2, 3]
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return [f for f in coda_frames(sample_root(), frames=FRAMES)]
+
+
+@pytest.fixture(scope="module")
+def pipe(exports):
+    return CrestePipeline.from_exports(*exports)
+
+
+def _outputs(out_dir, seq=SAMPLE_SEQUENCE):
+    return {int(p.stem): load_npz(p) for p in sorted((out_dir / "frames" / seq).glob("*.npz"))}
+
+
+def test_runner_equals_library_step_by_step(exports, pipe, frames, tmp_path):
+    """Runner cost maps equal the library functions called one by one (fp32, 1e-5), and the same arcs."""
+    enc, contract = load_exported(exports[0])
+    rew = load_checkpoint(exports[1])
+    spec = reward_grid(pipe.pipeline.bev)
+    traj = CodaDataset(sample_root()).poses(SAMPLE_SEQUENCE)
+    guide = PathGuidance(traj.xyz_m[:, :2])
+    rep = run_stream(iter(frames), pipe, tmp_path, guidance=guide, progress=False)
+    assert rep.processed == len(FRAMES) and not rep.skipped
+    outs = _outputs(tmp_path)
+    prev = None
+    for fr in frames:
+        rgb = torch.from_numpy(fr.image_rgb).permute(2, 0, 1)[None].float() / 255.0
+        depth = torch.from_numpy(sparse_depth_image(fr))[None, None]
+        p2p = torch.from_numpy(feature_p2p(fr.calib, contract["p2p"]["feature_downsample"])).float()[None]
+        with torch.no_grad():
+            y = enc(rgb, depth, p2p).y_bev
+            r = rew(reward_input_from_bev(y, spec)).reshape(spec.grid.shape).numpy()
+        cost = reward_to_cost(r, spec.fov_mask())
+        o = outs[fr.frame]
+        assert np.std(cost) > 1e-3  # a non-trivial map is compared
+        np.testing.assert_allclose(o["cost"], cost, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(o["reward"], r, rtol=1e-5, atol=1e-6)
+        carrot, _ = guide.carrot(fr.T_world_lidar)
+        v = 0.0 if prev is None else float(np.linalg.norm(fr.T_world_lidar[:2, 3] - prev.T_world_lidar[:2, 3]) / (fr.timestamp_s - prev.timestamp_s))
+        cm = pipe.cost(r, fr)
+        cmd = plan_step(cm, carrot, v, arcs=pipe.arcs, config=pipe.navigator)
+        assert int(o["arc_index"]) == (-1 if cmd.arc_index is None else cmd.arc_index)
+        assert math.isclose(float(o["v_mps"]), cmd.v_mps, abs_tol=1e-12)
+        prev = fr
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert set(report["latency_ms"]) == {"preprocess", "perception", "reward", "cost", "plan", "total"}
+    assert report["processed"] == len(FRAMES)
+
+
+@pytest.mark.parametrize("ros", ["ros2", "ros1"])
+def test_bag_replays_through_runner(pipe, frames, tmp_path, ros):
+    """A bag written from the sample replays: same cost maps as the folder, the dropped sweep skipped."""
+    bag = tmp_path / ("s.bag" if ros == "ros1" else "s_bag")
+    write_bag(frames, bag, ros=ros, drop_lidar=[2])
+    items = list(bag_frames(bag, sequence=SAMPLE_SEQUENCE))
+    kinds = [type(i).__name__ for i in items]
+    assert kinds == ["SensorFrame", "SensorFrame", "Skipped", "SensorFrame"]
+    assert "dropped LiDAR" in items[2].reason
+    rep_bag = run_stream(iter(items), pipe, tmp_path / "bag_out", progress=False)
+    rep_dir = run_stream(iter(frames), pipe, tmp_path / "dir_out", progress=False)
+    assert rep_bag.processed == 3 and len(rep_bag.skipped) == 1 and rep_dir.processed == 4
+    a, b = _outputs(tmp_path / "bag_out"), _outputs(tmp_path / "dir_out")
+    assert sorted(a) == [0, 1, 3]
+    for k in a:
+        np.testing.assert_allclose(a[k]["cost"], b[k]["cost"], rtol=1e-6, atol=1e-6)
+    f0 = items[0]
+    np.testing.assert_array_equal(f0.points_lidar, frames[0].points_lidar)
+    np.testing.assert_allclose(f0.T_world_lidar, frames[0].T_world_lidar, atol=1e-9)
+    np.testing.assert_allclose(f0.calib.T_cam_lidar, frames[0].calib.T_cam_lidar, atol=1e-9)
+
+
+def test_corrupt_and_truncated_bags(frames, tmp_path):
+    """Garbage is refused at open; a truncated bag yields what it holds and a Skipped item, never a crash."""
+    junk = tmp_path / "junk.bag"
+    junk.write_bytes(b"#ROSBAG V2.0\n" + bytes(range(256)) * 40)
+    with pytest.raises(BagError, match="cannot open"):
+        list(bag_frames(junk))
+    with pytest.raises(BagError, match="cannot open"):
+        list(bag_frames(tmp_path / "missing.bag"))
+    bag = write_bag(frames, tmp_path / "t.bag", ros="ros1")
+    data = bag.read_bytes()
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(data[: len(data) // 2])
+    try:
+        items = list(bag_frames(cut))
+    except BagError as e:  # the index at the end is gone: refused with the reason
+        assert "cannot open" in str(e)
+    else:
+        assert all(isinstance(i, (SensorFrame, Skipped)) for i in items)
+
+
+def test_runner_never_leaves_partial_files(pipe, frames, tmp_path):
+    """A source that dies mid-run: finished frames are complete, no mcap (nor its temp file) is left."""
+
+    def dying():
+        yield frames[0]
+        yield frames[1]
+        raise OSError("disk unplugged")
+
+    with pytest.raises(OSError, match="unplugged"):
+        run_stream(dying(), pipe, tmp_path, mcap=True, progress=False)
+    names = sorted(p.name for p in tmp_path.rglob("*") if p.is_file())
+    assert names == ["000000.npz", "000001.npz"]
+    for k, o in _outputs(tmp_path).items():
+        assert o["cost"].shape == pipe.spec.grid.shape
+
+
+def test_mcap_written_and_readable(pipe, frames, tmp_path):
+    from mcap.reader import make_reader
+
+    run_stream(iter(frames[:2]), pipe, tmp_path, mcap=True, write_frames=False, progress=False)
+    with open(tmp_path / "run.mcap", "rb") as f:
+        msgs = [(c.topic, json.loads(m.data)) for _, c, m in make_reader(f).iter_messages()]
+    assert [t for t, _ in msgs].count("/creste/command") == 2
+    cost = next(m for t, m in msgs if t == "/creste/costmap")
+    assert len(cost["cost_u8"]) == cost["rows"] * cost["cols"]
+
+
+def _with(frame: SensorFrame, **kw) -> SensorFrame:
+    return dataclasses.replace(frame, **kw)
+
+
+def test_contract_refuses_with_the_fix(pipe, frames, tmp_path):
+    fr = frames[0]
+    c = fr.calib
+    # 1. wrong image size (calibration consistent with it)
+    small = _with(fr, image_rgb=np.ascontiguousarray(fr.image_rgb[::2, ::2]), calib=c.scaled(0.5))
+    with pytest.raises(ContractError, match=r"expects 306×256 px.*resize"):
+        check_frame(small, pipe.contract)
+    # 2. intrinsics taken at twice the resolution
+    K2 = c.K.copy()
+    K2[:2] *= 2
+    wrong_k = _with(fr, calib=Calibration(K2, c.width_px, c.height_px, c.T_cam_lidar))
+    with pytest.raises(ContractError, match=r"2× the model's"):
+        check_frame(wrong_k, pipe.contract)
+    # 3. a re-mounted LiDAR: refused by default, accepted when allowed
+    T = c.T_cam_lidar.copy()
+    T[0, 3] += 0.05
+    moved = _with(fr, calib=Calibration(c.K, c.width_px, c.height_px, T))
+    with pytest.raises(ContractError, match="allow_new_calibration"):
+        check_frame(moved, pipe.contract)
+    check_frame(moved, pipe.contract, allow_new_calibration=True)
+    # 4. LiDAR in millimetres
+    mm = _with(fr, points_lidar=fr.points_lidar * np.array([1000, 1000, 1000, 1], np.float32))
+    with pytest.raises(ContractError, match="millimetres"):
+        check_frame(mm, pipe.contract)
+    # The runner skips each bad frame with its reason and keeps going.
+    rep = run_stream(iter([small, fr, mm, frames[1]]), pipe, tmp_path, progress=False)
+    assert rep.processed == 2 and [s["frame"] for s in rep.skipped] == [0, 0]
+    assert "expects 306×256" in rep.skipped[0]["reason"] and "millimetres" in rep.skipped[1]["reason"]
+
+
+def test_dropped_files_in_a_coda_folder(tmp_path):
+    """A CODa folder with a missing sweep and a corrupt image: both Skipped, with the reason."""
+    import shutil
+
+    root = tmp_path / "coda"
+    shutil.copytree(sample_root(), root, ignore=shutil.ignore_patterns("sim_gt", "creste_labels"))
+    ds = CodaDataset(root)
+    img, scan = ds._paths(SAMPLE_SEQUENCE, 1)
+    scan.unlink()
+    img2, _ = ds._paths(SAMPLE_SEQUENCE, 2)
+    img2.write_bytes(b"not a jpeg")
+    items = list(coda_frames(root, frames=[0, 1, 2, 3]))
+    assert [type(i).__name__ for i in items] == ["SensorFrame", "Skipped", "Skipped", "SensorFrame"]
+    assert "LiDAR sweep missing" in items[1].reason and "decode" in items[2].reason
+
+
+def test_bf16_and_channels_last_close_to_fp32(exports, frames):
+    """bf16 autocast + channels-last give the fp32 reward to bf16 accuracy."""
+    fp32 = CrestePipeline.from_exports(*exports)
+    fast = CrestePipeline.from_exports(*exports, config=RuntimeConfig(precision="bf16", channels_last=True))
+    a, b = fp32.step(frames[0]), fast.step(frames[0])
+    scale = float(np.abs(a.reward).max())
+    assert scale > 0 and float(np.abs(a.reward - b.reward).max()) / scale < 0.1
+    assert b.cost_map.cost.min() >= 0 and b.cost_map.cost.max() <= 1
+
+
+def test_reward_must_read_the_encoder_output(exports):
+    from creste_lab.reward.msfcn import MultiScaleFCN
+
+    enc, contract = load_exported(exports[0])
+    from creste_lab.config import get_preset
+
+    with pytest.raises(ValueError, match="train the reward on this encoder"):
+        CrestePipeline(enc, contract, MultiScaleFCN(17), get_preset("lab"))
+
+
+def test_path_guidance_carrot_hand_worked():
+    g = PathGuidance(np.c_[np.linspace(0, 20, 41), np.zeros(41)])
+    T = np.eye(4)
+    c, rem = g.carrot(T)
+    np.testing.assert_allclose(c, [6.0, 0.0]) and None
+    assert rem == pytest.approx(20.0)
+    T[:2, :2] = [[0, -1], [1, 0]]  # facing +y (90°): the path ahead is on the robot's right
+    c, _ = g.carrot(T)
+    np.testing.assert_allclose(c, [0.0, -6.0], atol=1e-12)
+
+
+def test_warp_cost_map_round_trip():
+    """Warping into a pose and back restores every cell that stayed in view."""
+    from creste_lab.geometry import BevGrid
+    from creste_lab.planning.navigator import CostMap
+
+    g = BevGrid.centred(20, 20, 0.5)
+    rng = np.random.default_rng(0)
+    cm = CostMap(rng.random(g.shape).astype(np.float32), rng.random(g.shape) > 0.9, g)
+    p0, p1 = np.array([3.0, -2.0, 0.4]), np.array([3.0 + 1.0 * math.cos(0.4), -2.0 + 1.0 * math.sin(0.4), 0.4])
+    back = warp_cost_map(warp_cost_map(cm, p0, p1), p1, p0)
+    seen = back.cost < 1.0
+    assert seen.mean() > 0.7
+    np.testing.assert_array_equal(back.cost[seen], cm.cost[seen])
+
+
+def test_live_source_matches_the_generator():
+    """The live world's frame 0 is the sample's frame 0 (LiDAR bit-exact; image before JPEG close)."""
+    from creste_lab.runtime.sources import live_frames
+
+    ds = CodaDataset(sample_root())
+    meta = ds.meta(SAMPLE_SEQUENCE)
+    live = next(itertools.islice(live_frames(meta["area"], seed=0, num_frames=len(ds.frames(SAMPLE_SEQUENCE)), sequence=SAMPLE_SEQUENCE), 1))
+    ref = ds.frame(SAMPLE_SEQUENCE, 0)
+    np.testing.assert_array_equal(live.points_lidar, ref.points_lidar)
+    np.testing.assert_allclose(live.T_world_lidar, ref.T_world_lidar)
+    assert np.abs(live.image_rgb.astype(int) - ref.image_rgb).mean() < 3.0
