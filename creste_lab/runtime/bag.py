@@ -270,7 +270,7 @@ def _image(msg) -> np.ndarray:
     if enc not in ("rgb8", "bgr8"):
         raise BagError(f"Image: encoding {msg.encoding!r} is not supported (rgb8, bgr8, or a CompressedImage)")
     a = np.asarray(msg.data, np.uint8).reshape(msg.height, msg.step)[:, : 3 * msg.width].reshape(msg.height, msg.width, 3)
-    return np.ascontiguousarray(a if enc == "rgb8" else a[..., ::-1])
+    return (a if enc == "rgb8" else a[..., ::-1]).copy()  # a writable copy, not a view of the message buffer
 
 
 def _points(msg) -> np.ndarray:
