@@ -255,3 +255,25 @@ def test_live_source_matches_the_generator():
     np.testing.assert_array_equal(live.points_lidar, ref.points_lidar)
     np.testing.assert_allclose(live.T_world_lidar, ref.T_world_lidar)
     assert np.abs(live.image_rgb.astype(int) - ref.image_rgb).mean() < 3.0
+
+
+def test_pack_export_halves_the_file_and_loads_the_same_model(exports, frames, tmp_path):
+    from creste_lab.runtime.weights import pack_export
+
+    dst = pack_export(exports[0], tmp_path / "fp16")
+    a, b = (exports[0] / "model.safetensors").stat().st_size, (dst / "model.safetensors").stat().st_size
+    assert b < 0.55 * a
+    full = CrestePipeline.from_exports(exports[0], exports[1]).step(frames[0])
+    half = CrestePipeline.from_exports(dst, exports[1]).step(frames[0])
+    scale = float(np.abs(full.reward).max())
+    assert float(np.abs(full.reward - half.reward).max()) <= 0.02 * scale
+
+
+def test_lab_weights_names_the_missing_part(monkeypatch, tmp_path):
+    from creste_lab.runtime import weights
+
+    monkeypatch.setattr(weights, "WEIGHTS_ROOT", tmp_path)
+    with pytest.raises(FileNotFoundError, match="train-runtime-weights"):
+        weights.lab_weights("reward")
+    with pytest.raises(ValueError, match="part must be"):
+        weights.lab_weights("decoder")
