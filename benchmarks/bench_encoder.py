@@ -3,9 +3,10 @@
 Run ``python benchmarks/bench_encoder.py [--presets lab paper] [--threads 2]``. For each preset it
 times, on one untrained model in eval mode with batch 1: ``f_rgbd`` (trunk + decoder + heads), the
 lift + splat (soft and depth-distribution), and ``f_bev``, in fp32 and under
-``torch.autocast("cpu", dtype=torch.bfloat16)``, and prints the bf16 / fp32 speed-up of each stage.
-These CPUs have AMX (bf16 matmul ≈ 6× fp32 here); convolutions gain less. Timings on a shared
-machine are noisy: run it twice.
+``torch.autocast("cpu", dtype=torch.bfloat16)``, plus the whole forward (soft splat), and prints the
+bf16 / fp32 speed-up of each stage and each stage's share of the forward — ratios from one run, which
+survive a shared machine's noise better than the absolute times. These CPUs have AMX (``amx_bf16``);
+convolutions gain less than matmuls. Timings on a shared machine are noisy: run it twice.
 """
 
 from __future__ import annotations
@@ -64,7 +65,9 @@ def bench(preset: str, repeats: int) -> None:
             "lift+soft splat": lambda: model.splat(r, r.features, p2p),
             "lift+distribution": lambda: dist_model.splat(r, r.features, p2p),
             "f_bev": lambda: model.bev_net(bev_in),
+            "forward (soft)": lambda: model(rgb, depth, p2p),
         }
+        table = {}
         for name, fn in stages.items():
             res = {}
             for dtype in ("fp32", "bf16"):
@@ -79,7 +82,11 @@ def bench(preset: str, repeats: int) -> None:
                 except RuntimeError as e:  # e.g. a sparse op without a bf16 kernel
                     res[dtype] = float("nan")
                     print(f"  {name} {dtype}: {type(e).__name__}: {str(e)[:80]}")
+            table[name] = res
             print(f"  {name:18s} fp32 {res['fp32'] * 1e3:9.1f} ms   bf16 {res['bf16'] * 1e3:9.1f} ms   speed-up {res['fp32'] / res['bf16']:.2f}×")
+        whole = table["forward (soft)"]
+        shares = ", ".join(f"{n} {table[n]['fp32'] / whole['fp32']:.0%}/{table[n]['bf16'] / whole['bf16']:.0%}" for n in ("f_rgbd", "lift+soft splat", "f_bev"))
+        print(f"  share of the forward (fp32/bf16): {shares}")
 
 
 def main() -> None:

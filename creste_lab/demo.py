@@ -250,7 +250,8 @@ def _runtime_stage(root: Path, seq: str, encoder_dir: Path, reward_dir: Path, ou
         summary[f"runtime.{st}_ms_median"] = v["median"]
     summary["runtime.frames"] = float(rep.processed)
     summary["runtime.rate_hz"] = rep.frame_rate_hz
-    last = sorted((out / "run" / "frames" / seq).glob("*.npz"))[-1]
+    done = sorted((out / "run" / "frames" / seq).glob("*.npz"))
+    last = done[len(done) // 2]  # mid-drive: the carrot is a full 6 m ahead
     o = load_npz(last)
     g = pipe.spec.grid
     fig, ax = plt.subplots(figsize=(7, 4))

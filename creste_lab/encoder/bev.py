@@ -98,11 +98,15 @@ class BevBackbone(nn.Module):
         self.dynamic_head = DeconvHead(w3, w1, d, cfg.dynamic_channels)
         self.elevation_head = DeconvHead(w3, w1, d, 2)
 
+    def trunk(self, bev: Tensor) -> tuple[Tensor, Tensor]:
+        """The shared encoder: (layer1, layer3) features that every decoder reads."""
+        l1 = self.layer1(self.stem(bev))
+        return l1, self.layer3(self.layer2(l1))
+
     def forward(self, bev: Tensor) -> BevOutput:
         """(B, C_in, rows, cols) BEV features → :class:`BevOutput` at the same size."""
         if bev.ndim != 4:
             raise ValueError(f"BevBackbone: expected (B, C, rows, cols), got {tuple(bev.shape)}")
         hw = tuple(bev.shape[-2:])
-        l1 = self.layer1(self.stem(bev))
-        l3 = self.layer3(self.layer2(l1))
+        l1, l3 = self.trunk(bev)
         return BevOutput(self.static_head(l3, l1, hw), self.dynamic_head(l3, l1, hw), self.elevation_head(l3, l1, hw))

@@ -11,13 +11,14 @@ import torch
 import torch.distributed as dist
 
 from creste_lab.config import get_preset
-from creste_lab.encoder.config import encoder_config
+from creste_lab.encoder.config import EncoderConfig, encoder_config
+from creste_lab.encoder.evaluate import evaluate_encoder
 from creste_lab.encoder.export import export_encoder
 from creste_lab.encoder.model import CresteEncoder
-from creste_lab.encoder.targets import GroundTruthLabels, LabelSetLabels
-from creste_lab.encoder.train import train_stage
+from creste_lab.encoder.targets import GroundTruthLabels, LabelSetLabels, TeacherFrom
+from creste_lab.encoder.train import latest_checkpoint, load_checkpoint, train_stage
 
-__all__ = ["train_encoder"]
+__all__ = ["train_encoder", "load_run", "evaluate_runs", "format_table", "TABLE_METRICS"]
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +36,9 @@ def train_encoder(
     splat_mode: str = "soft",
     dynamic_loss: str = "ce",
     batch_size: int | None = None,
+    freeze_epochs: int | None = None,
+    lr_gamma: float | None = None,
+    dynamic_weighting: str = "frequency",
     max_steps: int | None = None,
     resume: bool = True,
     export: bool = True,
@@ -58,6 +62,10 @@ def train_encoder(
         splat_mode: ``soft`` (expected-depth bilinear splat, the reference) or ``distribution`` (LSS lift).
         dynamic_loss: ``ce`` or ``supcon``.
         batch_size: samples per step and process (default: the preset's).
+        freeze_epochs: stage-2 epochs with f_rgbd frozen (default: the preset's).
+        lr_gamma: exponential LR decay per epoch (default: the preset's, the reference's 0.98).
+        dynamic_weighting: dynamic CE class weights: ``frequency`` (``1/ln(1.02 + f)`` from the training
+            labels) or ``none``.
         max_steps: stop each stage after this many steps (smoke runs).
         resume: continue from the newest checkpoint in ``out``.
         export: write the inference model and its input contract to ``out/export``.
@@ -76,7 +84,8 @@ def train_encoder(
         cfg,
         splat=dataclasses.replace(cfg.splat, mode=splat_mode),
         bev=dataclasses.replace(cfg.bev, dynamic_loss=dynamic_loss),
-        train=dataclasses.replace(cfg.train, **({"batch_size": batch_size} if batch_size else {})),
+        train=dataclasses.replace(cfg.train, dynamic_weighting=dynamic_weighting, **{k: v for k, v in
+                                  (("batch_size", batch_size), ("freeze_epochs", freeze_epochs), ("lr_gamma", lr_gamma)) if v is not None}),  # fmt: skip
     )
     out = Path(out)
     own_group = False
@@ -102,3 +111,75 @@ def train_encoder(
         if own_group:
             dist.destroy_process_group()
     return out
+
+
+TABLE_METRICS = ("depth_absrel", "teacher_cosine", "elevation_mae_m", "static_ari", "dynamic_iou")
+"""The issue's table columns, in order (see :func:`creste_lab.encoder.evaluate.sample_metrics`)."""
+
+
+def load_run(run: str | Path | None, *, preset: str = "lab", variant: str = "rgbd") -> CresteEncoder:
+    """The newest checkpoint of a run folder, or (``run=None``) the untrained network of ``preset``/``variant``.
+
+    The untrained network is what training starts from (seed of the preset's ``TrainConfig``; the
+    ImageNet trunk loaded, every other weight at its initialisation).
+    """
+    if run is None:
+        cfg = encoder_config(preset, variant)
+        torch.manual_seed(cfg.train.seed)
+        return CresteEncoder(cfg, get_preset(preset)).eval()
+    ck = latest_checkpoint(run)
+    if ck is None:
+        raise FileNotFoundError(f"{run}: no checkpoint under {Path(run) / 'checkpoints'}")
+    import json
+
+    cfg = EncoderConfig.from_dict(json.loads(ck.read_text())["config"])
+    cfg = dataclasses.replace(cfg, rgbd=dataclasses.replace(cfg.rgbd, pretrained=False, trunk_weights=None))
+    model = CresteEncoder(cfg, get_preset(cfg.preset))
+    info = load_checkpoint(ck, model)
+    log.info("loaded %s (stage %d, epoch %d, step %d)", ck, info.stage, info.epoch, info.global_step)
+    return model.eval()
+
+
+def evaluate_runs(
+    runs: dict[str, str | Path | None],
+    data: str | Path,
+    labels: str | Path,
+    *,
+    preset: str = "lab",
+    against: str = "ground_truth",
+    sequences: list[str] | None = None,
+) -> dict[str, dict[str, float]]:
+    """Evaluate several runs on a held-out dataset; return ``{name: metrics}``.
+
+    Args:
+        runs: name → run folder (``None`` = the untrained ``rgbd`` network).
+        data: held-out dataset root.
+        labels: its label set (``creste-lab labels``; labelled with the *training* PCA basis, so the
+            teacher target is in the space the students were trained to predict).
+        preset: pipeline preset.
+        against: ``"ground_truth"`` (the embedded world's depth, instances, dynamic cells and elevation,
+            with the label set's teacher target) or ``"labels"`` (everything from the label set).
+        sequences: restrict to these sequences.
+    """
+    if against not in ("ground_truth", "labels"):
+        raise ValueError(f"evaluate_runs: against must be 'ground_truth' or 'labels', got {against!r}")
+    pipeline = get_preset(preset)
+    results: dict[str, dict[str, float]] = {}
+    sources: dict[int, object] = {}
+    for name, run in runs.items():
+        model = load_run(run, preset=preset)
+        K = model.cfg.rgbd.teacher_channels
+        if K not in sources:
+            ls = LabelSetLabels(data, labels, pipeline, teacher_channels=K, sequences=sequences)
+            sources[K] = ls if against == "labels" else TeacherFrom(GroundTruthLabels(data, pipeline, teacher_channels=K, sequences=sequences), ls)
+        results[name] = evaluate_encoder(model, sources[K])
+        log.info("%s: %s", name, results[name])
+    return results
+
+
+def format_table(results: dict[str, dict[str, float]], metrics: tuple[str, ...] = TABLE_METRICS) -> str:
+    """A Markdown table of :func:`evaluate_runs`' results (one row per run)."""
+    lines = ["| model | " + " | ".join(metrics) + " |", "|---" * (len(metrics) + 1) + "|"]
+    for name, m in results.items():
+        lines.append(f"| {name} | " + " | ".join("n/a" if m.get(k) != m.get(k) else f"{m[k]:.3f}" for k in metrics) + " |")
+    return "\n".join(lines)

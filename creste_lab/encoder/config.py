@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 from creste_lab.encoder.splat import DepthBins
 
-__all__ = ["RgbdConfig", "SplatConfig", "BevBackboneConfig", "LossWeights", "TrainConfig", "EncoderConfig", "encoder_config", "VARIANTS"]
+__all__ = ["RgbdConfig", "SplatConfig", "BevBackboneConfig", "LossWeights", "TrainConfig", "EncoderConfig", "encoder_config", "VARIANTS", "DYNAMIC_WEIGHTINGS"]
 
 VARIANTS = ("rgbd", "rgb", "frozen_teacher")
 """Table II variants: RGB-D (ours), RGB-only, frozen teacher (the teacher's features fed directly)."""
@@ -119,6 +119,10 @@ class LossWeights:
     """Elevation smooth-L1 (β 0.2)."""
 
 
+DYNAMIC_WEIGHTINGS = ("frequency", "sqrt_frequency", "none")
+"""Valid :attr:`TrainConfig.dynamic_weighting` values."""
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Optimiser and schedule."""
@@ -143,6 +147,20 @@ class TrainConfig:
     """At most min(median count, this) pixels per instance enter the contrastive loss."""
     seed: int = 0
     """Seed of initialisation and sampling (passed as generators)."""
+    dynamic_weighting: str = "frequency"
+    """Class weights of the dynamic CE: ``"frequency"`` = ``1 / ln(1.02 + f_k)`` from the training labels'
+    class frequencies inside the FOV (the reference reads ``1 / ln(count)`` from a class-weight file),
+    ``"sqrt_frequency"`` = the square root of those weights (milder: the frequency weights made the
+    lab-scale head mark ~300× too many cells dynamic), ``"none"`` = unweighted. Ignored when
+    ``dynamic_class_weights`` is given."""
+    dynamic_class_weights: tuple[float, ...] | None = None
+    """Explicit dynamic CE class weights (one per dynamic class), e.g. from another run."""
+
+    def __post_init__(self) -> None:
+        if self.dynamic_weighting not in DYNAMIC_WEIGHTINGS:
+            raise ValueError(f"TrainConfig.dynamic_weighting must be one of {DYNAMIC_WEIGHTINGS}, got {self.dynamic_weighting!r}")
+        if self.dynamic_class_weights is not None:
+            object.__setattr__(self, "dynamic_class_weights", tuple(float(x) for x in self.dynamic_class_weights))
 
 
 @dataclass(frozen=True)

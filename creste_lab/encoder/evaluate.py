@@ -94,12 +94,20 @@ def predict(model: CresteEncoder, samples: Sequence[EncoderSample]) -> EncoderOu
         return model(b["rgb"], b["depth_m"], b["p2p"], teacher=b["teacher"])
 
 
-def sample_metrics(out: EncoderOutput, s: EncoderSample, i: int = 0, *, generator: torch.Generator | None = None) -> dict[str, float]:
-    """Metrics of batch element ``i`` of ``out`` against sample ``s`` (NaN where a label is absent)."""
+def sample_metrics(out: EncoderOutput, s: EncoderSample, i: int = 0, *, generator: torch.Generator | None = None,
+                   depth_range_m: tuple[float, float] | None = None) -> dict[str, float]:  # fmt: skip
+    """Metrics of batch element ``i`` of ``out`` against sample ``s`` (NaN where a label is absent).
+
+    ``depth_range_m`` = (near, far) restricts depth AbsRel to labels in that range (the depth bins'
+    range, which the network can represent; :func:`evaluate_encoder` passes it); ``None`` = every label > 0.
+    ``dynamic_cells`` is the number of true dynamic FOV cells (so a NaN / noisy IoU can be judged).
+    """
     g = generator or torch.Generator().manual_seed(0)
     m: dict[str, float] = {}
     d_true, d_pred = s.depth_label_m, out.rgbd.depth_m[i]
     valid = d_true > 0
+    if depth_range_m is not None:
+        valid &= (d_true >= depth_range_m[0]) & (d_true < depth_range_m[1])
     m["depth_absrel"] = float(((d_pred - d_true).abs() / d_true)[valid].mean()) if valid.any() else math.nan
     if out.rgbd.semantic is not None:
         cos = torch.nn.functional.cosine_similarity(out.rgbd.semantic[i], s.teacher, dim=0)
@@ -125,17 +133,30 @@ def sample_metrics(out: EncoderOutput, s: EncoderSample, i: int = 0, *, generato
     p = pred_dyn & s.fov_mask
     union = (t | p).sum()
     m["dynamic_iou"] = float((t & p).sum() / union) if t.any() else math.nan
+    m["dynamic_cells"] = float(t.sum())
     return m
 
 
-def evaluate_encoder(model: CresteEncoder, source: LabelSource, keys: Sequence[tuple[str, int]] | None = None, *, batch_size: int = 2) -> dict[str, float]:
-    """Mean of :func:`sample_metrics` over ``keys`` (NaN-aware)."""
+def evaluate_encoder(model: CresteEncoder, source: LabelSource, keys: Sequence[tuple[str, int]] | None = None, *, batch_size: int = 2,
+                     full_depth_range: bool = False) -> dict[str, float]:  # fmt: skip
+    """Mean of :func:`sample_metrics` over ``keys`` (NaN-aware; ``dynamic_cells`` is summed, ``samples`` counts).
+
+    Depth AbsRel is over labels inside the model's depth-bin range unless ``full_depth_range``.
+    Dynamic IoU is the mean over samples that hold at least one true dynamic cell.
+    """
+    b = model.cfg.rgbd.depth_bins
+    rng = None if full_depth_range else (b.min_m, b.max_m)
     keys = list(source.keys() if keys is None else keys)
     rows: list[dict[str, float]] = []
     g = torch.Generator().manual_seed(0)
     for s in range(0, len(keys), batch_size):
         samples = [source.load(*k) for k in keys[s : s + batch_size]]
         out = predict(model, samples)
-        rows += [sample_metrics(out, smp, i, generator=g) for i, smp in enumerate(samples)]
+        rows += [sample_metrics(out, smp, i, generator=g, depth_range_m=rng) for i, smp in enumerate(samples)]
     names = rows[0].keys() if rows else []
-    return {n: float(np.nanmean([r[n] for r in rows])) if any(np.isfinite(r[n]) for r in rows) else math.nan for n in names}
+    res = {n: float(np.nanmean([r[n] for r in rows])) if any(np.isfinite(r[n]) for r in rows) else math.nan for n in names}
+    if rows:
+        res["dynamic_cells"] = float(sum(r["dynamic_cells"] for r in rows))
+        res["dynamic_samples"] = float(sum(r["dynamic_cells"] > 0 for r in rows))
+    res["samples"] = float(len(rows))
+    return res

@@ -12,7 +12,7 @@ from torch import Tensor
 
 from creste_lab.encoder.splat import DepthBins
 
-__all__ = ["depth_ce_loss", "depth_l1_loss", "distill_loss", "supcon_loss", "dynamic_ce_loss", "elevation_loss", "sample_instance_pixels"]
+__all__ = ["depth_ce_loss", "depth_l1_loss", "distill_loss", "supcon_loss", "dynamic_ce_loss", "dynamic_class_weights", "elevation_loss", "sample_instance_pixels"]
 
 
 def _zero(x: Tensor) -> Tensor:
@@ -120,6 +120,31 @@ def dynamic_ce_loss(logits: Tensor, classes: Tensor, valid: Tensor | None = None
     if not (target >= 0).any():
         return _zero(logits)
     return F.cross_entropy(logits, target, weight=class_weights, ignore_index=-100)
+
+
+def dynamic_class_weights(counts: Tensor, c: float = 1.02) -> Tensor:
+    """Class weights ``w_k = 1 / ln(c + f_k)`` from label counts, ``f_k`` = the class's frequency.
+
+    The ENet weighting (Paszke et al. 2016, §5.2), the bounded form of the reference's
+    ``1 / ln(count + 1e-5)`` (``REFERENCE.md`` §3.6): a class that fills every cell gets
+    ``1 / ln(1 + c) ≈ 1.4``, an absent or very rare one at most ``1 / ln(c) ≈ 50`` (for c = 1.02).
+
+    Args:
+        counts: (K,) cell counts per class (e.g. inside the FOV over the training set).
+        c: the smoothing constant (> 1).
+
+    Example:
+        >>> w = dynamic_class_weights(torch.tensor([990.0, 10.0]))
+        >>> [round(float(x), 2) for x in w]
+        [1.43, 33.83]
+    """
+    if c <= 1.0:
+        raise ValueError(f"dynamic_class_weights: c must be > 1, got {c}")
+    counts = torch.as_tensor(counts, dtype=torch.float64)
+    if counts.ndim != 1 or (counts < 0).any():
+        raise ValueError(f"dynamic_class_weights: counts must be a non-negative 1-D tensor, got {tuple(counts.shape)}")
+    f = counts / counts.sum().clamp(min=1.0)
+    return (1.0 / torch.log(c + f)).float()
 
 
 def elevation_loss(pred: Tensor, elevation: Tensor, beta: float = 0.2) -> Tensor:

@@ -12,6 +12,8 @@ Two sources implement it:
   (``{seq}/labels/{frame}.npz``: dense depth, teacher PCA, static/dynamic BEV, elevation).
 
 Both return :class:`EncoderSample`, so the trainer does not know which one it has.
+:class:`TeacherFrom` combines two sources (ground-truth geometry + the real teacher target of a label
+set), to evaluate against ground truth where the generated labels are imperfect.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from creste_lab.encoder.model import feature_p2p
 from creste_lab.geometry import project_lidar_to_image
 from creste_lab.types import SensorFrame
 
-__all__ = ["EncoderSample", "LabelSource", "MissingLabelError", "GroundTruthLabels", "LabelSetLabels", "collate", "sparse_depth_image"]
+__all__ = ["EncoderSample", "LabelSource", "MissingLabelError", "GroundTruthLabels", "LabelSetLabels", "TeacherFrom", "collate", "sparse_depth_image"]
 
 log = logging.getLogger(__name__)
 
@@ -195,13 +197,22 @@ class LabelSetLabels(_Base):
     """Targets from a label set written by :func:`creste_lab.labels.writer.write_labels` (keyframes only)."""
 
     def __init__(self, root: str | Path, labels_root: str | Path, pipeline: PipelineConfig, *, teacher_channels: int,
-                 feature_downsample: int = 4, sequences: list[str] | None = None) -> None:  # fmt: skip
+                 feature_downsample: int = 4, sequences: list[str] | None = None, cache: bool = True) -> None:  # fmt: skip
         super().__init__(root, pipeline, teacher_channels=teacher_channels, feature_downsample=feature_downsample, sequences=sequences)
         self.labels_root = Path(labels_root)
         self._keys = [(s, f) for (s, f) in self._keys if (self.labels_root / s / "labels" / f"{f}.npz").is_file()]
+        self._cache: dict[tuple[str, int], EncoderSample] | None = {} if cache else None
 
     def load(self, sequence: str, frame: int) -> EncoderSample:
-        """Read one keyframe's label file."""
+        """Read one keyframe's label file (cached in memory unless ``cache=False``: epochs re-read nothing)."""
+        if self._cache is not None and (sequence, frame) in self._cache:
+            return self._cache[(sequence, frame)]
+        s = self._read(sequence, frame)
+        if self._cache is not None:
+            self._cache[(sequence, frame)] = s
+        return s
+
+    def _read(self, sequence: str, frame: int) -> EncoderSample:
         path = self.labels_root / sequence / "labels" / f"{frame}.npz"
         if not path.is_file():
             raise MissingLabelError(f"{sequence}/{frame}: no label file {path}")
@@ -221,3 +232,30 @@ class LabelSetLabels(_Base):
         dyn = torch.from_numpy((lab["dynamic_bev"][1] > 0).astype(np.int64))
         return EncoderSample(sequence, frame, rgb, depth, p2p, torch.from_numpy(dense), teacher, torch.from_numpy(lab["static_bev"].astype(np.int64)),
                              dyn, torch.from_numpy(lab["elevation"].astype(np.float32)), self.fov)  # fmt: skip
+
+
+class TeacherFrom:
+    """A :class:`LabelSource` with ``base``'s samples and ``teacher``'s teacher target (keys = both have them).
+
+    E.g. ``TeacherFrom(GroundTruthLabels(...), LabelSetLabels(...))``: ground-truth depth, instances,
+    dynamic cells and elevation, with the real DINOv2 PCA target (which has no ground truth).
+    """
+
+    def __init__(self, base: LabelSource, teacher: LabelSource) -> None:
+        have = set(teacher.keys())
+        self.base, self.teacher = base, teacher
+        self._keys = [k for k in base.keys() if k in have]
+        self.ds = getattr(base, "ds", None)
+
+    def keys(self) -> list[tuple[str, int]]:
+        return list(self._keys)
+
+    def load(self, sequence: str, frame: int) -> EncoderSample:
+        """``base``'s sample with the teacher target replaced."""
+        import dataclasses
+
+        s = self.base.load(sequence, frame)
+        t = self.teacher.load(sequence, frame).teacher
+        if t.shape[1:] != s.teacher.shape[1:]:
+            raise ValueError(f"{sequence}/{frame}: teacher grids differ {tuple(t.shape)} vs {tuple(s.teacher.shape)}")
+        return dataclasses.replace(s, teacher=t)

@@ -32,11 +32,11 @@ from safetensors.torch import load_file
 from tqdm.auto import tqdm
 
 from creste_lab.data.atomic import atomic_write_bytes, atomic_write_text
-from creste_lab.encoder.losses import depth_ce_loss, depth_l1_loss, distill_loss, dynamic_ce_loss, elevation_loss, supcon_loss
+from creste_lab.encoder.losses import depth_ce_loss, depth_l1_loss, distill_loss, dynamic_ce_loss, dynamic_class_weights, elevation_loss, supcon_loss
 from creste_lab.encoder.model import CresteEncoder
 from creste_lab.encoder.targets import LabelSource, collate
 
-__all__ = ["compute_losses", "train_stage", "set_backbone_frozen", "save_checkpoint", "load_checkpoint", "CheckpointInfo", "latest_checkpoint"]
+__all__ = ["compute_losses", "train_stage", "dynamic_label_counts", "resolve_dynamic_weights", "set_backbone_frozen", "save_checkpoint", "load_checkpoint", "CheckpointInfo", "latest_checkpoint", "bev_trunk_features", "train_dynamic_head"]
 
 log = logging.getLogger(__name__)
 
@@ -47,11 +47,13 @@ def _rank_world() -> tuple[int, int]:
     return 0, 1
 
 
-def compute_losses(model: CresteEncoder, batch: dict[str, torch.Tensor], stage: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+def compute_losses(model: CresteEncoder, batch: dict[str, torch.Tensor], stage: int, generator: torch.Generator | None = None,
+                   dynamic_weights: torch.Tensor | None = None) -> dict[str, torch.Tensor]:  # fmt: skip
     """Forward a batch and return every weighted term plus ``"total"``.
 
     Stage 1: ``0.5·CE_depth + 0.1·SmoothL1(metric depth) + 1.0·MSE(teacher)`` (f_rgbd only).
     Stage 2: ``1·SupCon(static) + 2·dynamic + 2·MSE(teacher) + 0.5·CE_depth + 0.1·SmoothL1 + 3·elevation``.
+    ``dynamic_weights`` (one per dynamic class) weights the dynamic CE (:func:`resolve_dynamic_weights`).
     """
     cfg = model.cfg
     w, bins = cfg.loss, cfg.rgbd.depth_bins
@@ -72,13 +74,46 @@ def compute_losses(model: CresteEncoder, batch: dict[str, torch.Tensor], stage: 
         terms["static"] = w.static * supcon_loss(full.bev.static, batch["static_bev"], fov, temperature=t.supcon_temperature,
                                                  max_per_instance=t.supcon_max_per_instance, generator=generator)  # fmt: skip
         if cfg.bev.dynamic_loss == "ce":
-            terms["dynamic"] = w.dynamic * dynamic_ce_loss(full.bev.dynamic, batch["dynamic_bev"], fov)
+            terms["dynamic"] = w.dynamic * dynamic_ce_loss(full.bev.dynamic, batch["dynamic_bev"], fov, class_weights=dynamic_weights)
         else:
             terms["dynamic"] = w.dynamic * supcon_loss(full.bev.dynamic, batch["dynamic_bev"], fov, temperature=t.supcon_temperature,
                                                        max_per_instance=t.supcon_max_per_instance, generator=generator)  # fmt: skip
         terms["elevation"] = w.elevation * elevation_loss(full.bev.elevation, batch["elevation"])
     terms["total"] = sum(terms.values())
     return terms
+
+
+def dynamic_label_counts(source: LabelSource, keys: list[tuple[str, int]], num_classes: int) -> torch.Tensor:
+    """(num_classes,) float64 counts of each dynamic class over the FOV cells of ``keys``' labels."""
+    counts = torch.zeros(num_classes, dtype=torch.float64)
+    for k in keys:
+        s = source.load(*k)
+        cls = s.dynamic_bev[s.fov_mask.expand_as(s.dynamic_bev)].long()
+        if cls.numel() and (cls.min() < 0 or cls.max() >= num_classes):
+            raise ValueError(f"{k}: dynamic labels outside [0, {num_classes}): {cls.unique().tolist()}")
+        counts += torch.bincount(cls, minlength=num_classes).double()
+    return counts
+
+
+def resolve_dynamic_weights(model: CresteEncoder, source: LabelSource, keys: list[tuple[str, int]]) -> torch.Tensor | None:
+    """The dynamic CE class weights of ``model.cfg.train`` (explicit, from label frequencies, or ``None``)."""
+    cfg = model.cfg
+    if cfg.bev.dynamic_loss != "ce":
+        return None
+    n = cfg.bev.dynamic_classes
+    if cfg.train.dynamic_class_weights is not None:
+        w = torch.tensor(cfg.train.dynamic_class_weights, dtype=torch.float32)
+        if w.shape != (n,):
+            raise ValueError(f"TrainConfig.dynamic_class_weights has {w.numel()} entries, the dynamic head {n} classes")
+        return w
+    if cfg.train.dynamic_weighting == "none":
+        return None
+    counts = dynamic_label_counts(source, keys, n)
+    w = dynamic_class_weights(counts)
+    if cfg.train.dynamic_weighting == "sqrt_frequency":
+        w = w.sqrt()
+    log.info("dynamic CE: FOV cell counts %s -> class weights %s", counts.long().tolist(), [round(float(x), 3) for x in w])
+    return w
 
 
 def set_backbone_frozen(model: CresteEncoder, frozen: bool) -> None:
@@ -110,8 +145,12 @@ def _ckpt_paths(out_dir: Path, stage: int, epoch: int) -> tuple[Path, Path, Path
     return base.with_suffix(".model.safetensors"), base.with_suffix(".optim.safetensors"), base.with_suffix(".json")
 
 
-def save_checkpoint(out_dir: str | Path, model: CresteEncoder, opt: torch.optim.Optimizer, sched, stage: int, epoch: int, global_step: int) -> Path:
-    """Write model + optimiser safetensors and a JSON record (atomically; the JSON last). Returns the JSON path."""
+def save_checkpoint(out_dir: str | Path, model: CresteEncoder, opt: torch.optim.Optimizer, sched, stage: int, epoch: int, global_step: int,
+                    extra: dict | None = None) -> Path:  # fmt: skip
+    """Write model + optimiser safetensors and a JSON record (atomically; the JSON last). Returns the JSON path.
+
+    ``extra`` (JSON-serialisable) is stored in the record too (e.g. the dynamic class weights used).
+    """
     out_dir = Path(out_dir)
     (out_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
     pm, po, pj = _ckpt_paths(out_dir, stage, epoch)
@@ -122,7 +161,7 @@ def save_checkpoint(out_dir: str | Path, model: CresteEncoder, opt: torch.optim.
     flat = {f"{i}.{k}": (v if v.ndim else v.reshape(1)).contiguous() for i, st in osd["state"].items() for k, v in st.items()}
     atomic_write_bytes(po, save(flat) if flat else save({"_empty": torch.zeros(1)}))
     rec = {"stage": stage, "epoch": epoch, "global_step": global_step, "lr": opt.param_groups[0]["lr"], "scheduler": sched.state_dict(),
-           "param_groups": osd["param_groups"], "config": model.cfg.to_dict(), "model_file": pm.name, "optim_file": po.name}  # fmt: skip
+           "param_groups": osd["param_groups"], "config": model.cfg.to_dict(), "model_file": pm.name, "optim_file": po.name, **(extra or {})}  # fmt: skip
     atomic_write_text(pj, json.dumps(rec, indent=1, default=float) + "\n")
     return pj
 
@@ -239,6 +278,8 @@ def train_stage(
         for p in model.state_dict().values():
             dist.broadcast(p, 0)
     gen = torch.Generator().manual_seed(t.seed + 7919 * rank)
+    dyn_w = resolve_dynamic_weights(model, source, keys) if stage == 2 else None
+    extra = {"dynamic_class_weights": None if dyn_w is None else [float(x) for x in dyn_w]}
     metrics_path = out_dir / "metrics.csv"
     means: dict[str, float] = {}
     for epoch in range(start_epoch, epochs):
@@ -255,7 +296,7 @@ def train_stage(
             batch = collate([source.load(s, f) for s, f in bkeys])
             if world > 1:
                 _sync_buffers(model)
-            terms = compute_losses(model, batch, stage, gen)
+            terms = compute_losses(model, batch, stage, gen, dyn_w)
             if not torch.isfinite(terms["total"]):
                 raise FloatingPointError(f"stage {stage} step {step}: non-finite loss {({k: float(v) for k, v in terms.items()})}")
             opt.zero_grad(set_to_none=True)
@@ -285,9 +326,135 @@ def train_stage(
         sched.step()  # the schedule really steps (the reference's IRL stage never did)
         means = {k: v / max(n, 1) for k, v in sums.items()}
         if rank == 0:
-            save_checkpoint(out_dir, model, opt, sched, stage, epoch + 1, step)
+            save_checkpoint(out_dir, model, opt, sched, stage, epoch + 1, step, extra)
         log.info("stage %d epoch %d: %s", stage, epoch + 1, {k: round(v, 4) for k, v in means.items()})
         if max_steps is not None and step >= max_steps:
             break
     set_backbone_frozen(model, False)
+    return means
+
+
+# --------------------------------------------------------------------------------------------
+# Dynamic-head refit (stage 3)
+# --------------------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def bev_trunk_features(model: CresteEncoder, source: LabelSource, keys: list[tuple[str, int]], batch_size: int = 4) -> list[dict[str, torch.Tensor]]:
+    """Per sample: the shared BEV-encoder features ``l1``, ``l3`` (eval mode), the dynamic labels and the FOV.
+
+    What :meth:`~creste_lab.encoder.bev.BevBackbone.trunk` gives the decoders, cached so a single decoder
+    can be trained without re-running f_rgbd, the splat and the BEV encoder every step.
+    """
+    model.eval()
+    rows: list[dict[str, torch.Tensor]] = []
+    for s in range(0, len(keys), batch_size):
+        samples = [source.load(*k) for k in keys[s : s + batch_size]]
+        b = collate(samples)
+        out = model.rgbd(b["rgb"], b["depth_m"])
+        feats = b["teacher"] if model.cfg.variant == "frozen_teacher" else out.features
+        bev, _ = model.splat(out, feats, b["p2p"].to(feats.dtype))
+        l1, l3 = model.bev_net.trunk(bev)
+        for i, smp in enumerate(samples):
+            rows.append({"l1": l1[i].clone(), "l3": l3[i].clone(), "dynamic_bev": smp.dynamic_bev.long(), "fov_mask": smp.fov_mask})
+    return rows
+
+
+def train_dynamic_head(
+    model: CresteEncoder,
+    source: LabelSource,
+    out_dir: str | Path,
+    *,
+    epochs: int,
+    keys: list[tuple[str, int]] | None = None,
+    lr: float | None = None,
+    lr_gamma: float | None = None,
+    max_steps: int | None = None,
+    progress: bool = True,
+) -> dict[str, float]:
+    """Stage 3: refit only the dynamic decoder on cached BEV features; every other weight stays as it is.
+
+    After stage 2 at the ``lab`` scale the dynamic head was under-fitted (training IoU ≈ 0.03) while the
+    four other outputs were good; more joint epochs cost ~70 s each and could move those. This trains
+    ``model.bev_net.dynamic_head`` alone (AdamW, ``cfg.train``'s lr / γ / batch size / seed unless given),
+    with the rest of Θ in eval mode and without gradients, so depth, teacher, elevation and static
+    outputs are bit-identical to the input model. The shared BEV-encoder features are computed once
+    (:func:`bev_trunk_features`), which makes an epoch a few seconds. The class weights come from
+    ``cfg.train`` (:func:`resolve_dynamic_weights`; e.g. ``dynamic_weighting="sqrt_frequency"``).
+
+    Checkpoints are written as ``stage3_epochNNN`` (so :func:`latest_checkpoint` and ``load_run`` pick the
+    refit model, and :func:`train_stage` treats stages 1–2 as done); the JSON records the class weights
+    and the training IoU against the labels (``dynamic_train_iou``, argmax, pooled over FOV cells).
+    Resumes from the newest ``stage3`` checkpoint in ``out_dir``. Returns the last epoch's mean loss
+    (``"dynamic"``, unweighted CE) and ``"train_iou"``.
+
+    Raises:
+        ValueError: the dynamic head is not a CE head, or the source is empty.
+    """
+    if model.cfg.bev.dynamic_loss != "ce":
+        raise ValueError("train_dynamic_head: needs the cross-entropy dynamic head (dynamic_loss='ce')")
+    keys = list(source.keys()) if keys is None else list(keys)
+    if not keys:
+        raise ValueError("train_dynamic_head: the label source has no samples")
+    out_dir = Path(out_dir)
+    t = model.cfg.train
+    head = model.bev_net.dynamic_head
+    for p in model.parameters():
+        p.requires_grad_(False)
+    for p in head.parameters():
+        p.requires_grad_(True)
+    opt = torch.optim.AdamW(head.parameters(), lr=t.lr if lr is None else lr, weight_decay=t.weight_decay)
+    opt.param_groups[0]["stage"] = 3
+    sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=t.lr_gamma if lr_gamma is None else lr_gamma)
+    start_epoch, step = 0, 0
+    ck = latest_checkpoint(out_dir)
+    if ck is not None and json.loads(ck.read_text())["stage"] == 3:
+        info = load_checkpoint(ck, model, opt, sched)
+        start_epoch, step = info.epoch, info.global_step
+        log.info("resumed from %s (stage 3, epoch %d)", ck.name, info.epoch)
+    dyn_w = resolve_dynamic_weights(model, source, keys)
+    cache = bev_trunk_features(model, source, keys, t.batch_size)
+    hw = tuple(cache[0]["dynamic_bev"].shape[-2:])
+
+    def batch_of(idx: list[int]) -> tuple[torch.Tensor, ...]:
+        c = [cache[i] for i in idx]
+        return tuple(torch.stack([r[k] for r in c]) for k in ("l1", "l3", "dynamic_bev", "fov_mask"))
+
+    def train_iou() -> float:
+        head.eval()
+        inter = union = 0
+        with torch.no_grad():
+            for s in range(0, len(cache), 8):
+                l1, l3, y, fov = batch_of(list(range(s, min(s + 8, len(cache)))))
+                pred = head(l3, l1, hw).argmax(1) > 0
+                tt, pp = (y > 0) & fov, pred & fov
+                inter, union = inter + int((tt & pp).sum()), union + int((tt | pp).sum())
+        return inter / union if union else math.nan
+
+    means: dict[str, float] = {}
+    for epoch in range(start_epoch, epochs):
+        head.train()
+        g = torch.Generator().manual_seed(t.seed * 1000 + 3 * 7919 + epoch)
+        order = torch.randperm(len(cache), generator=g).tolist()
+        total, n = 0.0, 0
+        bar = tqdm(range(0, len(order), t.batch_size), desc=f"stage 3 epoch {epoch + 1}/{epochs}", disable=not progress or None, leave=False)
+        for s in bar:
+            l1, l3, y, fov = batch_of(order[s : s + t.batch_size])
+            loss = dynamic_ce_loss(head(l3, l1, hw), y, fov, class_weights=dyn_w)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step, n, total = step + 1, n + 1, total + float(loss.detach())
+            if max_steps is not None and step >= max_steps:
+                break
+        sched.step()
+        means = {"dynamic": total / max(n, 1), "train_iou": train_iou()}
+        save_checkpoint(out_dir, model, opt, sched, 3, epoch + 1, step,
+                        {"dynamic_class_weights": None if dyn_w is None else [float(x) for x in dyn_w], "dynamic_train_iou": means["train_iou"]})  # fmt: skip
+        log.info("stage 3 epoch %d: %s", epoch + 1, {k: round(v, 4) for k, v in means.items()})
+        if max_steps is not None and step >= max_steps:
+            break
+    for p in model.parameters():
+        p.requires_grad_(True)
+    model.eval()
     return means

@@ -106,6 +106,7 @@ def train_runtime_weights(
     data: list[Path] | None = None,
     heldout: list[Path] | None = None,
     every: int = 2,
+    rounds: int | None = None,
     seed: int = 0,
     quick: bool | None = None,
     install: bool = False,
@@ -123,6 +124,7 @@ def train_runtime_weights(
         data: generated dataset roots (every sequence in each is used; default: the bundled sample).
         heldout: generated dataset roots scored after training.
         every: a window starts at every ``every``-th frame.
+        rounds: Phase II–III rounds (default: the preset's).
         seed: seed.
         quick: quick settings (default: follow ``CRESTE_LAB_FAST``).
         install: copy the result (encoder in fp16) into the package's ``weights/lab``.
@@ -137,7 +139,7 @@ def train_runtime_weights(
     enc = encoder or lab_weights("encoder")
     pairs = [(r, s) for r in (data or [sample_root()]) for s in CodaDataset(r).sequences()]
     held = [(r, s) for r in (heldout or []) for s in CodaDataset(r).sequences()]
-    rep = train_runtime_reward(enc, pairs, out, every=every, seed=seed, quick=quick, heldout=held, progress=progress)
+    rep = train_runtime_reward(enc, pairs, out, every=every, seed=seed, quick=quick, rounds=rounds, heldout=held, progress=progress)
     print(json.dumps(rep, indent=1))
     if install:
         dst = WEIGHTS_ROOT / "lab"

@@ -28,7 +28,7 @@ from safetensors.torch import load_file, save
 
 from creste_lab.data.atomic import atomic_save_json, atomic_write_bytes
 
-__all__ = ["WEIGHTS_ROOT", "lab_weights", "pack_export", "encoder_window_features", "train_runtime_reward"]
+__all__ = ["WEIGHTS_ROOT", "lab_weights", "pack_export", "encoder_window_features", "train_runtime_reward", "score_rewards"]
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +82,7 @@ def encoder_window_features(pipeline, root: str | Path, sequence: str):
 
 
 def train_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str | Path, str]], out_dir: str | Path, *,
-                         preset: str = "lab", every: int = 2, seed: int = 0, quick: bool | None = None,
+                         preset: str = "lab", every: int = 2, seed: int = 0, quick: bool | None = None, rounds: int | None = None,
                          heldout: Sequence[tuple[str | Path, str]] = (), progress: bool = True) -> dict:  # fmt: skip
     """Train the runtime's reward on the encoder's output: Phase I (→ ``reward_nocf/``) and Phases II–III (→ ``reward/``).
 
@@ -94,6 +94,7 @@ def train_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str 
         every: a window starts at every ``every``-th frame.
         seed: seed of initialisation, shuffling and counterfactual sampling.
         quick: the preset's quick settings (default: follow ``CRESTE_LAB_FAST``).
+        rounds: Phase II–III rounds (default: the preset's).
         heldout: ``(root, sequence)`` pairs scored after training (expert match, ranking accuracy, regret).
         progress: tqdm bars.
 
@@ -103,27 +104,14 @@ def train_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str 
     from creste_lab.reward.active import run_active_learning
     from creste_lab.reward.annotations import AnnotationStore
     from creste_lab.reward.config import get_reward_preset
-    from creste_lab.reward.demos import concat_demo_sets, sequence_demo_set
-    from creste_lab.reward.evaluate import evaluate_reward
-    from creste_lab.reward.train import predict_reward, save_checkpoint
-    from creste_lab.sim.groundtruth import load_ground_truth
+    from creste_lab.reward.train import save_checkpoint
 
     out = Path(out_dir)
     pipe = _encoder_pipeline(encoder_dir)
     cfg = get_reward_preset(preset, quick=quick)
-    worlds: dict[str, object] = {}
-
-    def demos_of(pairs):
-        sets = []
-        for root, seq in pairs:
-            key = f"{Path(root).name}:{seq}"
-            worlds[key] = load_ground_truth(root, seq).world
-            d = sequence_demo_set(root, seq, preset=preset, every=every, features=encoder_window_features(pipe, root, seq))
-            wins = tuple(dataclasses.replace(w, area=key) for w in d.windows)
-            sets.append(dataclasses.replace(d, windows=wins))
-        return concat_demo_sets(sets)
-
-    demos = demos_of(sequences)
+    if rounds is not None:
+        cfg = dataclasses.replace(cfg, active=dataclasses.replace(cfg.active, rounds=rounds))
+    demos, worlds = _encoder_demos(pipe, sequences, preset, every)
     log.info("runtime reward: %d windows, %d input channels", len(demos), demos.features.shape[1])
     store = AnnotationStore(out / "annotations")
     res = run_active_learning(demos, cfg, store, generator=torch.Generator().manual_seed(seed), rng=np.random.default_rng(seed),
@@ -136,12 +124,54 @@ def train_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str 
     save_checkpoint(final, out / "reward", extra={**extra, "phase": "III (counterfactuals)"})
     report: dict = {"windows": len(demos), "bad_counterfactuals": res.rounds[-1].num_bad if res.rounds else 0}
     if heldout:
-        test = demos_of(heldout)
-        for name, model in (("nocf", res.phase1.model), ("cf", final)):
-            m = evaluate_reward(predict_reward(model, test.features), test, cfg.irl, worlds.__getitem__)
-            report[f"heldout_{name}"] = {k: (float(v) if np.isfinite(v) else None) for k, v in dataclasses.asdict(m).items()}
+        report.update(score_rewards(encoder_dir, {"nocf": out / "reward_nocf", "cf": out / "reward"}, heldout,
+                                    out / "heldout_annotations", preset=preset, every=every, seed=seed))  # fmt: skip
     atomic_save_json(out / "report.json", report)
     return report
+
+
+def _encoder_demos(pipe, pairs, preset: str, every: int):
+    """Windows of ``(root, sequence)`` pairs with encoder features; windows keyed to their sequence's world crop."""
+    from creste_lab.reward.demos import concat_demo_sets, sequence_demo_set
+    from creste_lab.sim.groundtruth import load_ground_truth
+
+    worlds: dict[str, object] = {}
+    sets = []
+    for root, seq in pairs:
+        key = f"{Path(root).name}:{seq}"
+        worlds[key] = load_ground_truth(root, seq).world
+        d = sequence_demo_set(root, seq, preset=preset, every=every, features=encoder_window_features(pipe, root, seq))
+        sets.append(dataclasses.replace(d, windows=tuple(dataclasses.replace(w, area=key) for w in d.windows)))
+    return concat_demo_sets(sets), worlds
+
+
+def score_rewards(encoder_dir: str | Path, rewards: dict[str, str | Path], pairs: Sequence[tuple[str | Path, str]],
+                  store_dir: str | Path, *, preset: str = "lab", every: int = 2, seed: int = 0) -> dict:  # fmt: skip
+    """Held-out metrics of reward checkpoints on the encoder's output, with counterfactuals to rank.
+
+    Every held-out window gets counterfactual candidates labelled by the simulated operator (stored in
+    ``store_dir``, never trained on), so the report has the ranking accuracy besides expert match and regret.
+
+    Returns:
+        ``{f"heldout_{name}": metrics}``.
+    """
+    from creste_lab.reward.active import annotate_windows
+    from creste_lab.reward.annotations import AnnotationStore
+    from creste_lab.reward.config import get_reward_preset
+    from creste_lab.reward.evaluate import evaluate_reward
+    from creste_lab.reward.train import load_checkpoint, predict_reward
+
+    cfg = get_reward_preset(preset)
+    test, worlds = _encoder_demos(_encoder_pipeline(encoder_dir), pairs, preset, every)
+    store = AnnotationStore(store_dir)
+    annotate_windows(test, np.arange(len(test)), cfg, store, np.random.default_rng([seed, 99]), world_of=worlds.__getitem__)
+    anns = store.load_many([test.key(k) for k in range(len(test))])
+    ann_list = [anns.get(test.key(k)) for k in range(len(test))]
+    out = {}
+    for name, path in rewards.items():
+        m = evaluate_reward(predict_reward(load_checkpoint(Path(path)), test.features), test, cfg.irl, worlds.__getitem__, annotations=ann_list)
+        out[f"heldout_{name}"] = {k: (float(v) if np.isfinite(v) else None) for k, v in dataclasses.asdict(m).items()}
+    return out
 
 
 def _encoder_pipeline(encoder_dir: str | Path):

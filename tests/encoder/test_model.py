@@ -196,7 +196,7 @@ def test_label_set_source_reads_the_writer_layout(tmp_path):
               "teacher_pca": np.ones((8, 64, 76), np.float16), "static_bev": np.ones((R, C), np.uint16),
               "dynamic_bev": np.zeros((3, R, C), np.uint16), "elevation": np.zeros((2, R, C), np.float32)}  # fmt: skip
     np.savez(tmp_path / "0" / "labels" / "5.npz", **arrays)
-    src = LabelSetLabels(sample_root(), tmp_path, pc, teacher_channels=8)
+    src = LabelSetLabels(sample_root(), tmp_path, pc, teacher_channels=8, cache=False)  # the file is rewritten below
     assert src.keys() == [("0", 5)]  # keyframes with a label file only
     s = src.load("0", 5)
     assert float(s.depth_label_m.mean()) == pytest.approx(5.0) and s.teacher.dtype == torch.float32
