@@ -65,7 +65,7 @@ def train_encoder(
         freeze_epochs: stage-2 epochs with f_rgbd frozen (default: the preset's).
         lr_gamma: exponential LR decay per epoch (default: the preset's, the reference's 0.98).
         dynamic_weighting: dynamic CE class weights: ``frequency`` (``1/ln(1.02 + f)`` from the training
-            labels) or ``none``.
+            labels), ``sqrt_frequency`` (their square root, milder) or ``none``.
         max_steps: stop each stage after this many steps (smoke runs).
         resume: continue from the newest checkpoint in ``out``.
         export: write the inference model and its input contract to ``out/export``.

@@ -100,7 +100,8 @@ def sample_metrics(out: EncoderOutput, s: EncoderSample, i: int = 0, *, generato
 
     ``depth_range_m`` = (near, far) restricts depth AbsRel to labels in that range (the depth bins'
     range, which the network can represent; :func:`evaluate_encoder` passes it); ``None`` = every label > 0.
-    ``dynamic_cells`` is the number of true dynamic FOV cells (so a NaN / noisy IoU can be judged).
+    ``dynamic_cells`` is the number of true dynamic FOV cells (so a NaN / noisy IoU can be judged),
+    ``dynamic_predicted_cells`` the number of FOV cells predicted dynamic (argmax).
     """
     g = generator or torch.Generator().manual_seed(0)
     m: dict[str, float] = {}
@@ -134,12 +135,13 @@ def sample_metrics(out: EncoderOutput, s: EncoderSample, i: int = 0, *, generato
     union = (t | p).sum()
     m["dynamic_iou"] = float((t & p).sum() / union) if t.any() else math.nan
     m["dynamic_cells"] = float(t.sum())
+    m["dynamic_predicted_cells"] = float(p.sum())
     return m
 
 
 def evaluate_encoder(model: CresteEncoder, source: LabelSource, keys: Sequence[tuple[str, int]] | None = None, *, batch_size: int = 2,
                      full_depth_range: bool = False) -> dict[str, float]:  # fmt: skip
-    """Mean of :func:`sample_metrics` over ``keys`` (NaN-aware; ``dynamic_cells`` is summed, ``samples`` counts).
+    """Mean of :func:`sample_metrics` over ``keys`` (NaN-aware; ``dynamic_cells`` and ``dynamic_predicted_cells`` are summed, ``samples`` counts).
 
     Depth AbsRel is over labels inside the model's depth-bin range unless ``full_depth_range``.
     Dynamic IoU is the mean over samples that hold at least one true dynamic cell.
@@ -157,6 +159,7 @@ def evaluate_encoder(model: CresteEncoder, source: LabelSource, keys: Sequence[t
     res = {n: float(np.nanmean([r[n] for r in rows])) if any(np.isfinite(r[n]) for r in rows) else math.nan for n in names}
     if rows:
         res["dynamic_cells"] = float(sum(r["dynamic_cells"] for r in rows))
+        res["dynamic_predicted_cells"] = float(sum(r["dynamic_predicted_cells"] for r in rows))
         res["dynamic_samples"] = float(sum(r["dynamic_cells"] > 0 for r in rows))
     res["samples"] = float(len(rows))
     return res

@@ -36,7 +36,7 @@ from creste_lab.encoder.losses import depth_ce_loss, depth_l1_loss, distill_loss
 from creste_lab.encoder.model import CresteEncoder
 from creste_lab.encoder.targets import LabelSource, collate
 
-__all__ = ["compute_losses", "train_stage", "dynamic_label_counts", "resolve_dynamic_weights", "set_backbone_frozen", "save_checkpoint", "load_checkpoint", "CheckpointInfo", "latest_checkpoint", "bev_trunk_features", "train_dynamic_head"]
+__all__ = ["compute_losses", "train_stage", "dynamic_label_counts", "resolve_dynamic_weights", "set_backbone_frozen", "save_checkpoint", "load_checkpoint", "CheckpointInfo", "latest_checkpoint", "bev_trunk_features", "train_dynamic_head", "dynamic_probabilities", "best_dynamic_threshold", "set_dynamic_threshold"]
 
 log = logging.getLogger(__name__)
 
@@ -458,3 +458,54 @@ def train_dynamic_head(
         p.requires_grad_(True)
     model.eval()
     return means
+
+
+@torch.no_grad()
+def dynamic_probabilities(model: CresteEncoder, source: LabelSource, keys: list[tuple[str, int]], batch_size: int = 4) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Per sample: (P(dynamic) of the FOV cells, their label ``> 0``), from the 2-class CE head in eval mode."""
+    from creste_lab.encoder.evaluate import predict
+
+    if model.cfg.bev.dynamic_loss != "ce" or model.cfg.bev.dynamic_classes != 2:
+        raise ValueError("dynamic_probabilities: needs the 2-class cross-entropy dynamic head")
+    rows = []
+    for s in range(0, len(keys), batch_size):
+        samples = [source.load(*k) for k in keys[s : s + batch_size]]
+        out = predict(model, samples)
+        for i, smp in enumerate(samples):
+            fov = smp.fov_mask.expand_as(smp.dynamic_bev)
+            rows.append((torch.softmax(out.bev.dynamic[i].float(), 0)[1][fov], (smp.dynamic_bev > 0)[fov]))
+    return rows
+
+
+def best_dynamic_threshold(rows: list[tuple[torch.Tensor, torch.Tensor]], thresholds: torch.Tensor | None = None) -> tuple[float, float]:
+    """The threshold on P(dynamic) with the highest mean per-sample IoU (samples with a positive, as
+    :func:`~creste_lab.encoder.evaluate.evaluate_encoder`) and that IoU; ties go to the higher threshold.
+
+    Example:
+        >>> rows = [(torch.tensor([0.9, 0.6, 0.2]), torch.tensor([True, False, False]))]
+        >>> best_dynamic_threshold(rows, torch.tensor([0.5, 0.7]))
+        (0.7, 1.0)
+    """
+    th = torch.linspace(0.5, 0.995, 100) if thresholds is None else torch.as_tensor(thresholds, dtype=torch.float32)
+    pos = [(p, t) for p, t in rows if t.any()]
+    if not pos:
+        raise ValueError("best_dynamic_threshold: no sample has a positive cell")
+    ious = torch.stack([((p[None] > th[:, None]) & t).sum(1) / ((p[None] > th[:, None]) | t).sum(1) for p, t in pos]).double().mean(0)
+    best = int(len(th) - 1 - torch.argmax(ious.flip(0)))
+    return round(float(th[best]), 6), float(ious[best])
+
+
+def set_dynamic_threshold(model: CresteEncoder, threshold: float) -> None:
+    """Fold a decision threshold into the dynamic head: afterwards argmax ⇔ the old P(dynamic) > ``threshold``.
+
+    Subtracts ``logit(threshold)`` from the dynamic class's output bias (2-class CE head). This is the
+    prior correction for class-weighted training: weights ``w`` shift the learnt log-odds by about
+    ``ln(w_1 / w_0)``, so the plain argmax over-predicts the rare class. The logits every consumer sees
+    (the reward's ``y_bev`` included) change by that constant; the other heads are untouched.
+    """
+    if not 0.0 < threshold < 1.0:
+        raise ValueError(f"set_dynamic_threshold: threshold must be in (0, 1), got {threshold}")
+    if model.cfg.bev.dynamic_loss != "ce" or model.cfg.bev.dynamic_classes != 2:
+        raise ValueError("set_dynamic_threshold: needs the 2-class cross-entropy dynamic head")
+    with torch.no_grad():
+        model.bev_net.dynamic_head.proj.bias[1] -= math.log(threshold / (1.0 - threshold))
