@@ -1,6 +1,6 @@
 """One table of the deployed chain's stage latencies and ratios, from one run.
 
-``python benchmarks/run.py [--presets lab paper] [--threads 2] [--repeats 5] [--no-compile] [--json F]``
+``python benchmarks/run.py [--presets lab paper] [--threads 2] [--repeats 5] [--no-compile] [--compile-presets lab] [--json F]``
 
 For each preset it builds the runtime chain (:class:`creste_lab.runtime.CrestePipeline`) on one real
 frame of the embedded world (the bundled sample for ``lab``, one live render for ``paper``) and times
@@ -149,6 +149,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--no-compile", action="store_true")
+    ap.add_argument("--compile-presets", nargs="+", default=["lab"],
+                    help="presets that also get the compiled rows (compiling the paper model takes many minutes on 2 cores)")
     ap.add_argument("--json", default=None, help="also write the rows to this JSON file")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -156,7 +158,7 @@ def main() -> None:
     print(f"threads {args.threads}, repeats {args.repeats}, torch {torch.__version__}")
     chain: list[dict] = []
     for p in args.presets:
-        chain += chain_table(p, args.repeats, compile_ok)
+        chain += chain_table(p, args.repeats, compile_ok and p in args.compile_presets)
     hdr = f"{'preset':6} {'variant':22} " + " ".join(f"{s:>10}" for s in (*STAGES, "total")) + f" {'Hz':>7} {'× fp32':>7}"
     print("\nstage latency, ms (median)\n" + hdr)
     for r in chain:
