@@ -13,10 +13,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import statistics
-import time
 
 import torch
+from timing import median_time_s
 
 from creste_lab.config import get_preset
 from creste_lab.encoder.config import encoder_config
@@ -33,16 +32,6 @@ def _calib(pc) -> Calibration:
     K = intrinsics_from_fov(cam.width_px, cam.height_px, cam.hfov_deg)
     T_lidar_cam = se3(rot_y(np.radians(pc.rig.camera_pitch_deg)), pc.rig.camera_offset_m) @ np.linalg.inv(T_CAM_FROM_ROBOT_AXES)
     return Calibration(K, cam.width_px, cam.height_px, np.linalg.inv(T_lidar_cam))
-
-
-def _time(fn, repeats: int) -> float:
-    fn()
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
 
 
 def bench(preset: str, repeats: int) -> None:
@@ -78,7 +67,7 @@ def bench(preset: str, repeats: int) -> None:
                         fn()
 
                 try:
-                    res[dtype] = _time(run, repeats)
+                    res[dtype] = median_time_s(run, repeats)
                 except RuntimeError as e:  # e.g. a sparse op without a bf16 kernel
                     res[dtype] = float("nan")
                     print(f"  {name} {dtype}: {type(e).__name__}: {str(e)[:80]}")

@@ -18,11 +18,10 @@ Targets (issue): on 256², batch 1, ≤ 1.2 ms per VI iteration, ≤ 1 ms per vi
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
-from collections.abc import Callable
 
 import torch
+from timing import median_time_s
 import torch.nn.functional as F
 
 from creste_lab.reward.mdp import (
@@ -35,17 +34,6 @@ from creste_lab.reward.mdp import (
     state_visitation_reference,
     transition_kernel,
 )
-
-
-def _time(fn: Callable[[], object], repeats: int) -> float:
-    """Median wall time of ``fn`` in seconds, after one warm-up call."""
-    fn()
-    samples = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        samples.append(time.perf_counter() - t0)
-    return statistics.median(samples)
 
 
 def _problem(
@@ -75,11 +63,11 @@ def reference_cost_per_state(repeats: int) -> tuple[float, float, float]:
     the per-cell VI cost measured at 64×64 (linearity check)."""
     r, goal, start = _problem(1, 32, 32, torch.float64)
     with torch.no_grad():
-        vi = _time(lambda: soft_value_iteration_reference(r, goal, max_iters=1, tol=None), repeats) / (32 * 32)
+        vi = median_time_s(lambda: soft_value_iteration_reference(r, goal, max_iters=1, tol=None), repeats) / (32 * 32)
         policy = soft_value_iteration(r, goal, max_iters=20, tol=None)
-        vis = _time(lambda: state_visitation_reference(policy, start, horizon=2), repeats) / (2 * 32 * 32)
+        vis = median_time_s(lambda: state_visitation_reference(policy, start, horizon=2), repeats) / (2 * 32 * 32)
         r64, goal64, _ = _problem(1, 64, 64, torch.float64)
-        vi64 = _time(lambda: soft_value_iteration_reference(r64, goal64, max_iters=1, tol=None), 1) / (64 * 64)
+        vi64 = median_time_s(lambda: soft_value_iteration_reference(r64, goal64, max_iters=1, tol=None), 1) / (64 * 64)
     return vi, vis, vi64
 
 
@@ -113,15 +101,15 @@ def main() -> None:
         cells = B * H * W
         with torch.no_grad():
             solve = lambda: soft_value_iteration(reward, goal, max_iters=args.iters, tol=None)  # noqa: E731
-            vi = _time(solve, args.repeats) / args.iters
+            vi = median_time_s(solve, args.repeats) / args.iters
             policy = soft_value_iteration(reward, goal, max_iters=args.iters, tol=None)
-            vis = _time(lambda: state_visitation(policy, start, horizon=50), args.repeats) / 50
+            vis = median_time_s(lambda: state_visitation(policy, start, horizon=50), args.repeats) / 50
             K = 0.99 * transition_kernel(0.2)
             U = policy.V - policy.exit_value[:, None, None]
-            func = _time(lambda: _functional_backup(U, reward, K), args.repeats * 4)
+            func = median_time_s(lambda: _functional_backup(U, reward, K), args.repeats * 4)
             comp = ""
             if args.compile:
-                comp = f"{_time(lambda: compiled(U, reward, 0.99, 0.2), args.repeats * 4) * 1e3:9.3f}"
+                comp = f"{median_time_s(lambda: compiled(U, reward, 0.99, 0.2), args.repeats * 4) * 1e3:9.3f}"
         print(
             f"{preset:<6} {B:>2} {f'{H}×{W}':>8} | {vi * 1e3:8.3f} {ref_vi * cells * 1e3:9.1f}"
             f" {ref_vi * cells / vi:6.0f}×"
@@ -137,7 +125,7 @@ def main() -> None:
             with torch.no_grad():
                 state_visitation(soft_value_iteration(reward, goal, max_iters=100, tol=None), start, horizon=50)
 
-        print(f"  {preset:<6} B={B:<2} {H}×{W}: {_time(solve, max(1, args.repeats // 2)):.3f} s")
+        print(f"  {preset:<6} B={B:<2} {H}×{W}: {median_time_s(solve, max(1, args.repeats // 2)):.3f} s")
 
     print("\nconvergence: backups to tol = 1e-3 (max |ΔV|, checked every 10), γ = 0.99")
     reward, goal, _ = _problem(10, 64, 128)

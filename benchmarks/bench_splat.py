@@ -19,11 +19,10 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
-import statistics
 import time
-from collections.abc import Callable
 
 import torch
+from timing import median_time_s
 
 from creste_lab.config import get_preset
 from creste_lab.encoder.splat import (
@@ -53,16 +52,6 @@ def _setup():
     probs = torch.softmax(torch.randn(1, bins.num, H, W, generator=g), 1)
     feats = torch.randn(1, 96, H, W, generator=g)
     return H, W, p2p, bins, grid, probs, feats
-
-
-def _time(fn: Callable[[], object], repeats: int) -> float:
-    fn()
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
 
 
 def _kernels(H, W, p2p, bins, grid, probs, feats) -> dict[str, Callable[[], object]]:
@@ -116,7 +105,7 @@ def main() -> None:
     print(f"depth-distribution lift at the paper size: {H * W} px × {bins.num} bins × {feats.shape[1]} ch → {grid.rows}×{grid.cols}")
     print(f"  plan: {plan.src.numel():,} kept (pixel, bin) pairs of {H * W * bins.num:,}, {plan.num_entries:,} sparse entries, built in {t_plan:.2f} s (once per calibration)")
     ks = _kernels(H, W, p2p, bins, grid, probs, feats)
-    times = {"fast": _time(ks["fast"], args.repeats), "index_add": _time(ks["index_add"], 2), "cumsum": _time(ks["cumsum"], 2)}
+    times = {"fast": median_time_s(ks["fast"], args.repeats), "index_add": median_time_s(ks["index_add"], 2), "cumsum": median_time_s(ks["cumsum"], 2)}
     for k, v in times.items():
         print(f"  forward {k:10s} {v * 1e3:9.1f} ms")
     print(f"  ratio index_add / fast = {times['index_add'] / times['fast']:.1f}×   (target ≥ 5×)")
@@ -128,7 +117,7 @@ def main() -> None:
         p.grad = f.grad = None
         (depth_lift_splat(p, f, plan) * go).sum().backward()
 
-    print(f"  forward+backward fast  {_time(fwd_bwd, args.repeats) * 1e3:9.1f} ms")
+    print(f"  forward+backward fast  {median_time_s(fwd_bwd, args.repeats) * 1e3:9.1f} ms")
     mem = {k: _extra_memory_mib(k, args.threads) for k in ("fast", "index_add", "cumsum")}
     for k, v in mem.items():
         print(f"  extra memory {k:10s} {v:9.1f} MiB")
@@ -136,7 +125,7 @@ def main() -> None:
     depth = bins.expected_depth(probs)
     pts = expected_points(depth, p2p.float())
     fpts = feats.reshape(1, feats.shape[1], H * W)
-    t_soft = _time(lambda: soft_splat(pts, fpts, grid), args.repeats)
+    t_soft = median_time_s(lambda: soft_splat(pts, fpts, grid), args.repeats)
     print(f"expected-depth bilinear soft splat ({H * W} points × {feats.shape[1]} ch): forward {t_soft * 1e3:.1f} ms   (target ≤ 15 ms)")
     print(f"machine load average (1 min): {open('/proc/loadavg').read().split()[0]} on {torch.get_num_threads()} threads")
 

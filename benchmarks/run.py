@@ -28,10 +28,10 @@ import copy
 import dataclasses
 import json
 import statistics
-import time
 
 import numpy as np
 import torch
+from timing import median_time_s
 
 from creste_lab.config import get_preset
 from creste_lab.encoder.config import encoder_config
@@ -82,16 +82,6 @@ def _time_chain(pipe: CrestePipeline, frame, repeats: int, warmup: int) -> dict[
     return out
 
 
-def _median_time(fn, repeats: int) -> float:
-    fn()
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts) * 1e3
-
-
 def chain_table(preset: str, repeats: int, compile_ok: bool) -> list[dict]:
     frame = _frame(preset)
     enc, contract, reward, pc, what = _models(preset, frame)
@@ -123,12 +113,12 @@ def kernel_table(repeats: int) -> list[dict]:
     pts = torch.stack([torch.rand(1, n, generator=g) * 24 - 12, torch.rand(1, n, generator=g) * 24 - 12, torch.rand(1, n, generator=g) * 2.5 - 1.8], -1)
     feats = torch.randn(1, 32, n, generator=g)
     rows = []
-    fast = _median_time(lambda: soft_splat(pts, feats, grid), repeats)
-    ref = _median_time(lambda: soft_splat_reference(pts, feats, grid), 1)
+    fast = 1e3 * median_time_s(lambda: soft_splat(pts, feats, grid), repeats)
+    ref = 1e3 * median_time_s(lambda: soft_splat_reference(pts, feats, grid), 1)
     rows.append({"kernel": f"soft splat, lab ({n} points × 32 ch → {grid.rows}²)", "fast_ms": fast, "reference_ms": ref})
     r = -torch.rand(1, 24, 24, generator=g)
-    fast = _median_time(lambda: soft_value_iteration(r, max_iters=100, tol=None), repeats)
-    ref = _median_time(lambda: soft_value_iteration_reference(r.double(), max_iters=100, tol=None), 1)
+    fast = 1e3 * median_time_s(lambda: soft_value_iteration(r, max_iters=100, tol=None), repeats)
+    ref = 1e3 * median_time_s(lambda: soft_value_iteration_reference(r.double(), max_iters=100, tol=None), 1)
     rows.append({"kernel": "soft value iteration, 24² × 100 iterations (training only)", "fast_ms": fast, "reference_ms": ref})
     return rows
 

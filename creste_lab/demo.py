@@ -235,16 +235,18 @@ def _runtime_stage(root: Path, seq: str, encoder_dir: Path, reward_dir: Path, ou
 
     import matplotlib.pyplot as plt
 
-    from creste_lab.data.coda import CodaDataset
     from creste_lab.data.npz import load_npz
     from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
     from creste_lab.runtime.runner import PathGuidance, run_stream
     from creste_lab.runtime.sources import coda_frames
 
-    ds = CodaDataset(root)
+    from creste_lab.sim.groundtruth import load_ground_truth
+
     pipe = CrestePipeline.from_exports(encoder_dir, reward_dir, RuntimeConfig(precision="bf16", channels_last=True))
+    # The carrot follows the drive's planned route (the sample records only its first metres of it).
+    route = load_ground_truth(root, seq).expert_xy_m
     rep = run_stream(itertools.islice(coda_frames(root, [seq]), max_frames), pipe, out / "run",
-                     guidance=PathGuidance(ds.poses(seq).xyz_m[:, :2]), progress=False)  # fmt: skip
+                     guidance=PathGuidance(route), progress=False)  # fmt: skip
     files["runtime_report"] = out / "run" / "report.json"
     for st, v in rep.latency_ms.items():
         summary[f"runtime.{st}_ms_median"] = v["median"]

@@ -76,8 +76,14 @@ def run(
         seqs = sequences or ds.sequences()
         items = coda_frames(root, seqs)
         total = sum(len(ds.frames(s)) for s in seqs)
-        if len(seqs) == 1:
-            guidance = PathGuidance(ds.poses(seqs[0]).xyz_m[:, :2])
+        if len(seqs) == 1:  # a generated sequence's planned route, else the recorded drive
+            expert = Path(root) / "sim_gt" / seqs[0] / "expert.npz"
+            if expert.is_file():
+                from creste_lab.sim.groundtruth import load_ground_truth
+
+                guidance = PathGuidance(load_ground_truth(root, seqs[0]).expert_xy_m)
+            else:
+                guidance = PathGuidance(ds.poses(seqs[0]).xyz_m[:, :2])
     elif source == "bag":
         from creste_lab.runtime.bag import bag_frames
 
