@@ -9,11 +9,10 @@ Run: ``python benchmarks/bench_missions.py [--repeats N]``.
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
-from collections.abc import Callable
 
 import numpy as np
+from timing import median_time_s
 
 from creste_lab.config import get_preset
 from creste_lab.eval.costs import AgentObstacles, GeometricCost, OracleCost, SimFrame
@@ -27,14 +26,8 @@ from creste_lab.sim.areas import get_area
 from creste_lab.sim.world import build_world
 
 
-def _median_us(fn: Callable[[], object], repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e6 * statistics.median(times)
+def _median_us(fn, repeats: int) -> float:
+    return 1e6 * median_time_s(fn, repeats)
 
 
 def main(repeats: int = 200) -> None:

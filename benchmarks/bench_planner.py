@@ -7,11 +7,10 @@ arc scorer. Run: ``python benchmarks/bench_planner.py [--repeats N]``.
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
-from collections.abc import Callable
 
 import numpy as np
+from timing import median_time_s
 
 from creste_lab.geometry import BevGrid
 from creste_lab.osm import read_osm
@@ -20,14 +19,8 @@ from creste_lab.planning.global_planner import SubgoalTracker, build_walk_graph,
 from creste_lab.planning.speed import next_speed, time_optimal_profile
 
 
-def _median_us(fn: Callable[[], object], repeats: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e6 * statistics.median(times)
+def _median_us(fn, repeats: int) -> float:
+    return 1e6 * median_time_s(fn, repeats)
 
 
 def _local_rows(
