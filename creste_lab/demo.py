@@ -190,12 +190,13 @@ def _reward_stage(root: Path, seq: str, encoder_dir: Path, reward_dirs: dict[str
     from creste_lab.reward.demos import sequence_demo_set
     from creste_lab.reward.evaluate import evaluate_reward
     from creste_lab.reward.train import load_checkpoint, predict_reward
-    from creste_lab.runtime.weights import _encoder_pipeline, encoder_window_features, train_runtime_reward
+    from creste_lab.runtime.pipeline import CrestePipeline
+    from creste_lab.runtime.weights import encoder_window_features, train_runtime_reward
     from creste_lab.sim.groundtruth import load_ground_truth
 
     every = 8 if quick else 4
     rep = train_runtime_reward(encoder_dir, [(root, seq)], out / "reward", every=every, quick=True, progress=False)
-    pipe = _encoder_pipeline(encoder_dir)
+    pipe = CrestePipeline.from_exports(encoder_dir, None)
     demos = sequence_demo_set(root, seq, every=every, features=encoder_window_features(pipe, root, seq))
     store = AnnotationStore(out / "reward" / "annotations")
     anns = store.load_many([demos.key(k) for k in range(len(demos))])

@@ -77,15 +77,10 @@ class SensorLoopCost:
     def __post_init__(self) -> None:
         if self.period_ticks < 1:
             raise ValueError(f"SensorLoopCost.period_ticks must be >= 1, got {self.period_ticks}")
-        from creste_lab.geometry import intrinsics_from_fov, se3_inverse
-        from creste_lab.sim.render import rig_transforms
-        from creste_lab.types import Calibration
+        from creste_lab.sim.generate import rig_calibration
 
         self.grid = self.pipeline.spec.grid
-        cfg = self.pipeline.pipeline
-        _, T_lc = rig_transforms((0.0, 0.0), 0.0, 0.0, cfg.rig)
-        c = cfg.camera
-        self.calib = Calibration(intrinsics_from_fov(c.width_px, c.height_px, c.hfov_deg), c.width_px, c.height_px, se3_inverse(T_lc))
+        self.calib = rig_calibration(self.pipeline.pipeline)
 
     def perceive(self, t_s: float, pose: np.ndarray) -> CostMap:
         """Render at ``pose`` and run the chain's perception stages; returns the cost map."""
@@ -97,18 +92,9 @@ class SensorLoopCost:
         t0 = time.perf_counter()
         T_wl, lid, cam = render_sensors(self.world, self.agents, pose, t_s, self.pipeline.pipeline, self.seed, k)
         frame = SensorFrame("loop", k, float(t_s), cam.image_rgb, lid.sweep[lid.valid], self.calib, T_wl)
-        t1 = time.perf_counter()
-        p = self.pipeline
-        inputs = p.preprocess(frame)
-        t2 = time.perf_counter()
-        y = p.perceive(*inputs)
-        t3 = time.perf_counter()
-        r = p.reward(y)
-        t4 = time.perf_counter()
-        cm = p.cost(r, frame)
-        t5 = time.perf_counter()
-        self.latency_ms.append({"render": (t1 - t0) * 1e3, "preprocess": (t2 - t1) * 1e3, "perception": (t3 - t2) * 1e3,
-                                "reward": (t4 - t3) * 1e3, "cost": (t5 - t4) * 1e3})  # fmt: skip
+        render_ms = (time.perf_counter() - t0) * 1e3
+        _, cm, lat = self.pipeline.perceive_cost(frame)
+        self.latency_ms.append({"render": render_ms, **lat})
         return cm
 
     def __call__(self, frame) -> CostMap:

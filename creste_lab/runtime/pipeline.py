@@ -166,14 +166,14 @@ class CrestePipeline:
         fmt = torch.channels_last if config.channels_last else torch.contiguous_format
         self.encoder = encoder.eval().to(self.device, memory_format=fmt)
         self.reward_net = None if reward is None else reward.eval().to(self.device, memory_format=fmt)
-        self._encoder_fn, self._reward_fn = self.encoder, self.reward_net
-        if config.compile and reward is not None:
+        if config.compile:
+            # In place (``nn.Module.compile``): the CNN trunk and the reward; the splat's sparse ops stay eager.
             try:
-                self._encoder_fn = torch.compile(self.encoder.rgbd)  # the CNN trunk; the splat's sparse ops stay eager
-                self._reward_fn = torch.compile(self.reward_net)
+                self.encoder.rgbd.compile()
+                if self.reward_net is not None:
+                    self.reward_net.compile()
             except Exception as e:  # pragma: no cover - depends on the toolchain
                 log.warning("torch.compile unavailable (%s); running eager", e)
-                self._encoder_fn, self._reward_fn = self.encoder, self.reward_net
         self.fov = self.spec.fov_mask()
         self.arcs = make_arcs(navigator.arcs)
         cam = pipeline.camera
@@ -183,15 +183,16 @@ class CrestePipeline:
         self._p2p_key: bytes | None = None
 
     @classmethod
-    def from_exports(cls, encoder_dir: str | Path, reward_dir: str | Path, config: RuntimeConfig = RuntimeConfig(),
+    def from_exports(cls, encoder_dir: str | Path, reward_dir: str | Path | None, config: RuntimeConfig = RuntimeConfig(),
                      navigator: NavigatorConfig = NavigatorConfig()) -> CrestePipeline:  # fmt: skip
-        """Load an encoder export folder and a reward checkpoint folder."""
+        """Load an encoder export folder and a reward checkpoint folder (``None``: perception only)."""
         from creste_lab.encoder.export import load_exported
         from creste_lab.reward.train import load_checkpoint
 
         encoder, contract = load_exported(encoder_dir)
         rec = json.loads((Path(encoder_dir) / "contract.json").read_text())
-        return cls(encoder, contract, load_checkpoint(Path(reward_dir)), PipelineConfig.from_dict(rec["pipeline"]), config, navigator)
+        reward = None if reward_dir is None else load_checkpoint(Path(reward_dir))
+        return cls(encoder, contract, reward, PipelineConfig.from_dict(rec["pipeline"]), config, navigator)
 
     # ---- stages ---------------------------------------------------------------------------
 
@@ -221,26 +222,20 @@ class CrestePipeline:
     def perceive(self, rgb: torch.Tensor, depth: torch.Tensor, p2p: torch.Tensor) -> torch.Tensor:
         """(1, C, rows, cols) float32 ``y_bev``."""
         with torch.inference_mode(), _autocast(self.config):
-            if self._encoder_fn is self.encoder:
-                y = self.encoder(rgb, depth, p2p).y_bev
-            else:  # compiled trunk, eager splat and BEV net
-                enc = self.encoder
-                out = self._encoder_fn(rgb, depth)
-                feats, dens = enc.splat(out, out.features, p2p.to(out.features.dtype))
-                y = enc.bev_net(feats).y_bev
+            y = self.encoder(rgb, depth, p2p).y_bev
         return y.float()
 
     def reward(self, y_bev: torch.Tensor) -> np.ndarray:
         """(Hr, Wr) float32 reward of the forward half of ``y_bev``."""
         from creste_lab.reward.bev_inputs import reward_input_from_bev
 
-        if self._reward_fn is None:
+        if self.reward_net is None:
             raise RuntimeError("CrestePipeline: built without a reward network (perception only)")
         x = reward_input_from_bev(y_bev, self.spec)
         if self.config.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
         with torch.inference_mode(), _autocast(self.config):
-            r = self._reward_fn(x)
+            r = self.reward_net(x)
         return r.float().reshape(r.shape[-2:]).cpu().numpy()
 
     def cost(self, reward: np.ndarray, frame: SensorFrame) -> CostMap:
@@ -254,15 +249,12 @@ class CrestePipeline:
         """The arc and the speed."""
         return plan_step(cost_map, carrot_xy, v_now, goal_distance_m=goal_distance_m, arcs=self.arcs, config=self.navigator)
 
-    def step(self, frame: SensorFrame, carrot_xy: np.ndarray | None = None, v_now: float = 0.0,
-             goal_distance_m: float | None = None) -> FrameResult:  # fmt: skip
-        """Run every stage on one frame (carrot default: 6 m straight ahead).
+    def perceive_cost(self, frame: SensorFrame) -> tuple[np.ndarray, CostMap, dict[str, float]]:
+        """The stages up to the cost map: ``(reward, cost map, {stage: ms})`` for preprocess … cost.
 
         Raises:
             ContractError: from :meth:`preprocess`.
         """
-        carrot = np.array([self.navigator.global_planner.carrot_radius_m, 0.0]) if carrot_xy is None else np.asarray(carrot_xy, float)
-        lat: dict[str, float] = {}
         sync = torch.cuda.synchronize if self.device.type == "cuda" else (lambda: None)
         t0 = time.perf_counter()
         inputs = self.preprocess(frame)
@@ -275,9 +267,19 @@ class CrestePipeline:
         t3 = time.perf_counter()
         cm = self.cost(r, frame)
         t4 = time.perf_counter()
-        cmd = self.plan(cm, carrot, max(float(v_now), 0.0), goal_distance_m)
-        t5 = time.perf_counter()
-        for name, a, b in zip(STAGES, (t0, t1, t2, t3, t4), (t1, t2, t3, t4, t5)):
-            lat[name] = (b - a) * 1e3
-        return FrameResult(frame.sequence, frame.frame, frame.timestamp_s, r.astype(np.float32), cm, cmd, lat)
+        lat = {name: (b - a) * 1e3 for name, a, b in zip(STAGES[:4], (t0, t1, t2, t3), (t1, t2, t3, t4))}
+        return r, cm, lat
 
+    def step(self, frame: SensorFrame, carrot_xy: np.ndarray | None = None, v_now: float = 0.0,
+             goal_distance_m: float | None = None) -> FrameResult:  # fmt: skip
+        """Run every stage on one frame (carrot default: 6 m straight ahead).
+
+        Raises:
+            ContractError: from :meth:`preprocess`.
+        """
+        carrot = np.array([self.navigator.global_planner.carrot_radius_m, 0.0]) if carrot_xy is None else np.asarray(carrot_xy, float)
+        r, cm, lat = self.perceive_cost(frame)
+        t0 = time.perf_counter()
+        cmd = self.plan(cm, carrot, max(float(v_now), 0.0), goal_distance_m)
+        lat["plan"] = (time.perf_counter() - t0) * 1e3
+        return FrameResult(frame.sequence, frame.frame, frame.timestamp_s, r.astype(np.float32), cm, cmd, lat)

@@ -27,6 +27,7 @@ import torch
 from safetensors.torch import load_file, save
 
 from creste_lab.data.atomic import atomic_save_json, atomic_write_bytes
+from creste_lab.runtime.pipeline import CrestePipeline
 
 __all__ = ["WEIGHTS_ROOT", "lab_weights", "pack_export", "encoder_window_features", "train_runtime_reward", "score_rewards"]
 
@@ -107,7 +108,7 @@ def train_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str 
     from creste_lab.reward.train import save_checkpoint
 
     out = Path(out_dir)
-    pipe = _encoder_pipeline(encoder_dir)
+    pipe = CrestePipeline.from_exports(encoder_dir, None)  # perception only
     cfg = get_reward_preset(preset, quick=quick)
     if rounds is not None:
         cfg = dataclasses.replace(cfg, active=dataclasses.replace(cfg.active, rounds=rounds))
@@ -162,7 +163,7 @@ def score_rewards(encoder_dir: str | Path, rewards: dict[str, str | Path], pairs
     from creste_lab.reward.train import load_checkpoint, predict_reward
 
     cfg = get_reward_preset(preset)
-    test, worlds = _encoder_demos(_encoder_pipeline(encoder_dir), pairs, preset, every)
+    test, worlds = _encoder_demos(CrestePipeline.from_exports(encoder_dir, None), pairs, preset, every)
     store = AnnotationStore(store_dir)
     annotate_windows(test, np.arange(len(test)), cfg, store, np.random.default_rng([seed, 99]), world_of=worlds.__getitem__)
     anns = store.load_many([test.key(k) for k in range(len(test))])
@@ -172,14 +173,3 @@ def score_rewards(encoder_dir: str | Path, rewards: dict[str, str | Path], pairs
         m = evaluate_reward(predict_reward(load_checkpoint(Path(path)), test.features), test, cfg.irl, worlds.__getitem__, annotations=ann_list)
         out[f"heldout_{name}"] = {k: (float(v) if np.isfinite(v) else None) for k, v in dataclasses.asdict(m).items()}
     return out
-
-
-def _encoder_pipeline(encoder_dir: str | Path):
-    """A perception-only runtime pipeline around an encoder export (no reward yet)."""
-    from creste_lab.config import PipelineConfig
-    from creste_lab.encoder.export import load_exported
-    from creste_lab.runtime.pipeline import CrestePipeline
-
-    enc, contract = load_exported(encoder_dir)
-    rec = json.loads((Path(encoder_dir) / "contract.json").read_text())
-    return CrestePipeline(enc, contract, None, PipelineConfig.from_dict(rec["pipeline"]))
