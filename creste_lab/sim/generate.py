@@ -43,7 +43,7 @@ from creste_lab.sim.scene import World
 from creste_lab.sim.world import build_world
 from creste_lab.types import Calibration, GpsFix, SensorFrame, Trajectory
 
-__all__ = ["GENERATOR_VERSION", "GenerateSpec", "SimulatedDrive", "plan_drive", "render_frame", "render_sensors", "simulated_gps", "generate_sequence", "verify_manifest", "file_sha256"]
+__all__ = ["GENERATOR_VERSION", "GenerateSpec", "SimulatedDrive", "plan_drive", "rig_at", "rig_calibration", "render_frame", "render_sensors", "simulated_gps", "generate_sequence", "verify_manifest", "file_sha256"]
 
 log = logging.getLogger(__name__)
 
@@ -104,19 +104,29 @@ class SimulatedDrive:
 
     def rig(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
         """``(T_world_lidar, T_lidar_cam)`` at a frame."""
-        x, y, yaw = self.poses_xyyaw[frame]
-        z = float(self.world.sample("ground_m", np.array([x, y]), fill=0.0))
-        return rig_transforms((float(x), float(y)), float(yaw), z, self.config.rig)
+        return rig_at(self.world, self.poses_xyyaw[frame], self.config)
 
     def calibration(self) -> Calibration:
         """The camera calibration of every frame."""
-        cam = self.config.camera
-        _, T_lidar_cam = self.rig(0)
-        return Calibration(intrinsics_from_fov(cam.width_px, cam.height_px, cam.hfov_deg), cam.width_px, cam.height_px, se3_inverse(T_lidar_cam))
+        return rig_calibration(self.config)
 
     def trajectory(self) -> Trajectory:
         """LiDAR poses of every frame (the CODa pose file)."""
         return Trajectory(self.timestamps_s.copy(), np.stack([self.rig(k)[0] for k in range(len(self.timestamps_s))]))
+
+
+def rig_at(world: World, pose_xyyaw: np.ndarray, cfg: PipelineConfig) -> tuple[np.ndarray, np.ndarray]:
+    """``(T_world_lidar, T_lidar_cam)`` of a level robot at world pose ``(x, y, yaw)`` on the world's ground."""
+    x, y, yaw = (float(v) for v in pose_xyyaw)
+    z = float(world.sample("ground_m", np.array([x, y]), fill=0.0))
+    return rig_transforms((x, y), yaw, z, cfg.rig)
+
+
+def rig_calibration(cfg: PipelineConfig) -> Calibration:
+    """The camera calibration of the preset's rig (pinhole from the FOV, the fixed LiDAR → camera mount)."""
+    cam = cfg.camera
+    _, T_lidar_cam = rig_transforms((0.0, 0.0), 0.0, 0.0, cfg.rig)  # the mount does not depend on the pose
+    return Calibration(intrinsics_from_fov(cam.width_px, cam.height_px, cam.hfov_deg), cam.width_px, cam.height_px, se3_inverse(T_lidar_cam))
 
 
 def _rng(seed: int, frame: int, stream: int) -> np.random.Generator:
@@ -174,9 +184,7 @@ def render_sensors(world: World, agents: AgentSet | None, pose_xyyaw: np.ndarray
     The noise of render ``k`` comes from the ``(seed, k)`` streams, so a closed-loop caller that numbers
     its renders gets reproducible sensors.
     """
-    x, y, yaw = (float(v) for v in pose_xyyaw)
-    z = float(world.sample("ground_m", np.array([x, y]), fill=0.0))
-    T_wl, T_lc = rig_transforms((x, y), yaw, z, cfg.rig)
+    T_wl, T_lc = rig_at(world, pose_xyyaw, cfg)
     boxes = agents.boxes_at(float(t_s)) if agents is not None else []
     win = scene_window(world, T_wl[:2, 3], max(cfg.lidar.max_range_m, 40.0), boxes)
     lid = render_lidar(win, T_wl, cfg.lidar, rng=_rng(seed, k, _LIDAR))
