@@ -358,12 +358,21 @@ def depth_lift_cells(
     return _pair_cells(p2p, height, width, bins, grid, z_range_m)
 
 
-def _lift_pairs(probs: Tensor, feats: Tensor, cells_keep: tuple[Tensor, Tensor]):
+def _kept_volume(probs: Tensor, feats: Tensor, cells_keep: tuple[Tensor, Tensor], grid: BevGrid) -> tuple[Tensor, Tensor, int]:
+    """The baselines' shared first step: materialise ``probs ⊗ feats`` (B·N·D, C), keep the kept rows.
+
+    Returns:
+        ``(rows (K, C), flat target cell of each row in [0, B·cells), B)``.
+    """
     B, D, H, W, C = _check_lift_inputs(probs, feats)
     cell, keep = cells_keep
     if cell.shape != (B, H * W * D) or keep.shape != cell.shape:
         raise ValueError(f"depth lift: cells must be (B, N·D) = {(B, H * W * D)}, got {tuple(cell.shape)}")
-    return B, D, H, W, C, cell, keep
+    vol = probs.permute(0, 2, 3, 1).reshape(B, H * W, D, 1) * feats.permute(0, 2, 3, 1).reshape(B, H * W, 1, C)
+    vol = vol.reshape(B * H * W * D, C)
+    k = keep.reshape(-1)
+    target = (torch.arange(B).view(B, 1) * (grid.rows * grid.cols) + cell).reshape(-1)[k]
+    return vol[k], target, B
 
 
 def depth_lift_splat_index_add(probs: Tensor, feats: Tensor, cells_keep: tuple[Tensor, Tensor], grid: BevGrid) -> Tensor:
@@ -373,13 +382,8 @@ def depth_lift_splat_index_add(probs: Tensor, feats: Tensor, cells_keep: tuple[T
     (B·N·D, C) volume ``probs ⊗ feats``, filters the kept rows and adds each into its cell.
     ``cells_keep`` comes from :func:`depth_lift_cells`.
     """
-    B, D, H, W, C, cell, keep = _lift_pairs(probs, feats, cells_keep)
-    cells = grid.rows * grid.cols
-    vol = probs.permute(0, 2, 3, 1).reshape(B, H * W, D, 1) * feats.permute(0, 2, 3, 1).reshape(B, H * W, 1, C)
-    vol = vol.reshape(B * H * W * D, C)
-    k = keep.reshape(-1)
-    target = (torch.arange(B).view(B, 1) * cells + cell).reshape(-1)[k]
-    out = torch.zeros(B * cells, C, dtype=vol.dtype).index_add_(0, target, vol[k])
+    x, target, B = _kept_volume(probs, feats, cells_keep, grid)
+    out = torch.zeros(B * grid.rows * grid.cols, x.shape[1], dtype=x.dtype).index_add_(0, target, x)
     return _to_bev(out, B, grid)
 
 
@@ -389,13 +393,7 @@ def depth_lift_splat_cumsum(probs: Tensor, feats: Tensor, cells_keep: tuple[Tens
     Kept as the benchmark baseline the issue names; it is also exact up to fp32 cumsum rounding,
     which is why LSS's ``QuickCumsum`` exists.
     """
-    B, D, H, W, C, cell, keep = _lift_pairs(probs, feats, cells_keep)
-    cells = grid.rows * grid.cols
-    vol = probs.permute(0, 2, 3, 1).reshape(B, H * W, D, 1) * feats.permute(0, 2, 3, 1).reshape(B, H * W, 1, C)
-    vol = vol.reshape(B * H * W * D, C)
-    k = keep.reshape(-1)
-    ranks = (torch.arange(B).view(B, 1) * cells + cell).reshape(-1)[k]
-    x = vol[k]
+    x, ranks, B = _kept_volume(probs, feats, cells_keep, grid)
     order = torch.argsort(ranks)
     x, ranks = x[order], ranks[order]
     x = x.cumsum(0)
@@ -403,7 +401,7 @@ def depth_lift_splat_cumsum(probs: Tensor, feats: Tensor, cells_keep: tuple[Tens
     last[:-1] = ranks[1:] != ranks[:-1]
     x, ranks = x[last], ranks[last]
     x = torch.cat((x[:1], x[1:] - x[:-1]))
-    out = torch.zeros(B * cells, C, dtype=vol.dtype)
+    out = torch.zeros(B * grid.rows * grid.cols, x.shape[1], dtype=x.dtype)
     out[ranks] = x
     return _to_bev(out, B, grid)
 
