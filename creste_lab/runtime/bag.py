@@ -142,10 +142,11 @@ def write_bag(frames: Iterable[SensorFrame], path: str | Path, *, ros: str = "ro
             sec, nsec = sec + 1, nsec - 1_000_000_000
         return T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec)
 
+    Header = T["std_msgs/msg/Header"]
+    has_seq = "seq" in Header.__dataclass_fields__  # ROS1 headers carry a sequence number
+
     def header(t_s: float, frame_id: str, seq: int = 0):
-        if ros == "ros1":
-            return T["std_msgs/msg/Header"](seq=seq, stamp=stamp(t_s), frame_id=frame_id) if "seq" in T["std_msgs/msg/Header"].__dataclass_fields__ else T["std_msgs/msg/Header"](stamp=stamp(t_s), frame_id=frame_id)
-        return T["std_msgs/msg/Header"](stamp=stamp(t_s), frame_id=frame_id)
+        return Header(stamp=stamp(t_s), frame_id=frame_id, **({"seq": seq} if has_seq else {}))
 
     ser = ts.serialize_ros1 if ros == "ros1" else ts.serialize_cdr
     writer = Writer1(path) if ros == "ros1" else Writer2(path, version=9)
