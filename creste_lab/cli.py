@@ -116,6 +116,8 @@ def sim_generate(
     num_frames: int = 80,
     sequence: str = "0",
     image_format: str = "jpg",
+    num_pedestrians: int | None = None,
+    num_cars: int | None = None,
 ) -> None:
     """Render a sequence of the embedded world into OUT (CODa layout + ground truth + manifest).
 
@@ -127,10 +129,13 @@ def sim_generate(
         num_frames: Frames at 10 Hz.
         sequence: Sequence name on disk.
         image_format: 'jpg' (as CODa) or 'png'.
+        num_pedestrians: Moving pedestrians in the area (default: the preset's 30).
+        num_cars: Moving cars in the area (default: the preset's 10).
     """
     from creste_lab.sim.generate import GenerateSpec, generate_sequence
 
-    spec = GenerateSpec(preset=preset, area=area, seed=seed, num_frames=num_frames, sequence=sequence, image_format=image_format)
+    spec = GenerateSpec(preset=preset, area=area, seed=seed, num_frames=num_frames, sequence=sequence, image_format=image_format,
+                        num_pedestrians=num_pedestrians, num_cars=num_cars)  # fmt: skip
     print(f"manifest: {generate_sequence(spec, out).resolve()}")
 
 

@@ -20,7 +20,10 @@ Dynamic instances (§2.5–2.6)
       + SAM2.1, which have no offline weights; no offline vehicle detector exists;
     - **motion** (a departure, because the HOG detector alone finds few of the small, synthetic people
       and no vehicles): a non-ground point is *moving* when no point of the scans ``motion_offset``
-      frames before and after (mapped into this frame with the poses) lies within ``motion_radius_m``;
+      frames before and after (mapped into this frame with the poses) lies within ``motion_radius_m``
+      and at least one of those scans saw through it (its rays in a 3° cone around the point all
+      reach ≥ 0.5 m farther: the space was free then; without this check 60–80 % of the motion points of
+      the Kluuvi training sequence were tree canopies sampled at other heights from another pose);
       moving points are grouped (DBSCAN 0.5 m) into motion masks, classed vehicle when their footprint
       exceeds 1.5 m, else pedestrian.
 
@@ -64,6 +67,7 @@ __all__ = [
     "merge_instance_maps",
     "moving_points",
     "point_iou_matrix",
+    "seen_through",
 ]
 
 log = logging.getLogger(__name__)
@@ -374,6 +378,12 @@ class DynamicConfig:
     """A point is explained by another scan when one of its points lies this close."""
     motion_min_points: int = 5
     """Smallest motion mask."""
+    motion_free_space: bool = True
+    """A motion point must also have been seen through by another scan (:func:`seen_through`; departure)."""
+    free_space_cone_deg: float = 3.0
+    """Half-angle of the ray cone of the free-space check (about twice the ``lab`` beam spacing)."""
+    free_space_margin_m: float = 0.5
+    """Every ray of the cone must reach this much farther than the point."""
     vehicle_extent_m: float = 1.5
     """Motion masks with a larger horizontal extent are classed vehicle."""
 
@@ -394,16 +404,34 @@ class DynamicInstances:
     """(M, 4) people-detector boxes used as prompts."""
 
 
-def moving_points(points_ref: np.ndarray, others_ref: Sequence[np.ndarray], radius_m: float) -> np.ndarray:
-    """(N,) bool: no point of *any* of ``others_ref`` (scans mapped into this frame) within ``radius_m``.
+def moving_points(
+    points_ref: np.ndarray,
+    others_ref: Sequence[np.ndarray],
+    radius_m: float,
+    *,
+    origins_ref: Sequence[np.ndarray] | None = None,
+    cone_deg: float = 3.0,
+    margin_m: float = 0.5,
+) -> np.ndarray:
+    """(N,) bool: points no other scan explains, and (with ``origins_ref``) that another scan saw through.
 
-    With no other scans nothing is moving.
+    A point is *unexplained* when no point of *any* of ``others_ref`` (scans mapped into this frame) lies
+    within ``radius_m``. Unexplained alone also flags static surfaces that a sparse LiDAR samples at other
+    places from another pose (tree canopies, far walls: 60–80 % of the motion points in the Kluuvi
+    sequence). With ``origins_ref`` (each other scan's sensor origin in this frame) a point is moving only
+    when, in addition, at least one other scan *saw through* it (:func:`seen_through`): space that was
+    observed free and is now occupied. With no other scans nothing is moving.
+
+    Raises:
+        ValueError: ``origins_ref`` given with another length than ``others_ref``.
     """
     from scipy.spatial import cKDTree
 
     p = np.asarray(points_ref)[:, :3]
     if not others_ref or len(p) == 0:
         return np.zeros(len(p), bool)
+    if origins_ref is not None and len(origins_ref) != len(others_ref):
+        raise ValueError(f"moving_points: {len(origins_ref)} origins for {len(others_ref)} other scans")
     moving = np.ones(len(p), bool)
     for o in others_ref:
         o = np.asarray(o)[:, :3]
@@ -411,7 +439,55 @@ def moving_points(points_ref: np.ndarray, others_ref: Sequence[np.ndarray], radi
             return np.zeros(len(p), bool)
         d, _ = cKDTree(o).query(p, k=1, distance_upper_bound=radius_m)
         moving &= ~np.isfinite(d)
+    if origins_ref is None or not moving.any():
+        return moving
+    idx = np.flatnonzero(moving)
+    seen = np.zeros(len(idx), bool)
+    for o, c in zip(others_ref, origins_ref):
+        seen |= seen_through(p[idx], o, c, cone_deg=cone_deg, margin_m=margin_m)
+    moving[idx[~seen]] = False
     return moving
+
+
+def seen_through(points_ref: np.ndarray, other_ref: np.ndarray, origin_ref: np.ndarray, *, cone_deg: float = 3.0, margin_m: float = 0.5,
+                 neighbours: int = 16) -> np.ndarray:  # fmt: skip
+    """(N,) bool: the other scan observed the space of each point as free.
+
+    The other scan's returns are looked at from its own origin: those whose direction lies within
+    ``cone_deg`` of the direction to the point (at most ``neighbours`` of them). The point was seen through
+    when there is at least one such return and *all* of them are more than ``margin_m`` farther than the
+    point. A return in front (an occluder), at the point (the same surface) or no return at all (sky,
+    out of range) is no evidence. The cone should span the LiDAR's beam spacing (1.45° for the ``lab``
+    preset's 32 beams over 45°, 0.35° for ``paper``'s 128).
+
+    Args:
+        points_ref: (N, ≥3) query points in the reference frame.
+        other_ref: (M, ≥3) the other scan's points mapped into the reference frame.
+        origin_ref: (3,) the other scan's sensor origin in the reference frame.
+        cone_deg: half-angle of the cone of rays compared with each point.
+        margin_m: how much farther every ray must reach.
+        neighbours: most rays compared per point.
+    """
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(points_ref, np.float64)[:, :3]
+    o = np.asarray(other_ref, np.float64)[:, :3]
+    c = np.asarray(origin_ref, np.float64).reshape(3)
+    if len(p) == 0 or len(o) == 0:
+        return np.zeros(len(p), bool)
+    vo = o - c
+    ro = np.linalg.norm(vo, axis=1)
+    keep = ro > 1e-6
+    vo, ro = vo[keep], ro[keep]
+    vp = p - c
+    rp = np.linalg.norm(vp, axis=1)
+    chord = 2.0 * np.sin(np.deg2rad(cone_deg) / 2.0)
+    k = min(neighbours, len(ro))
+    d, i = cKDTree(vo / ro[:, None]).query(vp / np.maximum(rp, 1e-9)[:, None], k=k, distance_upper_bound=chord)
+    d, i = d.reshape(len(p), k), i.reshape(len(p), k)
+    hit = np.isfinite(d)
+    reach = np.where(hit, ro[np.minimum(i, len(ro) - 1)], np.inf)
+    return hit.any(1) & (reach.min(1) > rp + margin_m)
 
 
 def point_iou_matrix(labels_a: np.ndarray, labels_b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -444,6 +520,7 @@ def dynamic_instances(
     rng: np.random.Generator,
     *,
     others_ref: Sequence[np.ndarray] = (),
+    others_origin_ref: Sequence[np.ndarray] | None = None,
     grid: BevGrid | None = None,
     source: InstanceSource | None = None,
     cfg: DynamicConfig = DynamicConfig(),
@@ -456,13 +533,19 @@ def dynamic_instances(
         image_rgb: (H, W, 3) uint8 image of the same instant.
         rng: random generator (RANSAC).
         others_ref: scans ``motion_offset`` frames before/after, already in this LiDAR frame (motion prompts).
+        others_origin_ref: (3,) sensor origin of each of ``others_ref`` in this LiDAR frame (the free-space
+            check of ``cfg.motion_free_space``).
         grid: points outside this BEV grid are ignored (``None``: all points).
         source: box-prompt segmenter (default: boxes are the masks).
         cfg: settings.
 
     Raises:
-        ValueError: an empty scan or an image of another size than the calibration.
+        ValueError: an empty scan, an image of another size than the calibration, or other scans without
+            their origins while ``cfg.motion_free_space`` is on.
     """
+    if cfg.use_motion and cfg.motion_free_space and others_ref and others_origin_ref is None:
+        raise ValueError("dynamic_instances: the free-space motion check needs others_origin_ref (the other scans' "
+                         "sensor origins in this frame); pass them or set DynamicConfig(motion_free_space=False)")  # fmt: skip
     p = np.asarray(points_lidar)
     if p.ndim != 2 or p.shape[1] < 3 or len(p) == 0:
         raise ValueError(f"dynamic_instances: the scan has no points (shape {p.shape})")
@@ -499,7 +582,8 @@ def dynamic_instances(
                     masks.append((sel, 1))
             del u
     if cfg.use_motion and len(q) and others_ref:
-        mov = moving_points(q, others_ref, cfg.motion_radius_m)
+        mov = moving_points(q, others_ref, cfg.motion_radius_m, origins_ref=others_origin_ref if cfg.motion_free_space else None,
+                            cone_deg=cfg.free_space_cone_deg, margin_m=cfg.free_space_margin_m)  # fmt: skip
         if mov.sum() >= cfg.motion_min_points:
             lab = dbscan(q[mov], 0.5, 3)
             mi = np.flatnonzero(mov)

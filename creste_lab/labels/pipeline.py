@@ -217,9 +217,10 @@ def image_labels(
     src = source if source is not None else cfg.segmenter
     static = src.static_masks(frame.image_rgb, features=feats, depth_m=dense, calib=calib)
     T_lw = se3_inverse(frame.T_world_lidar)
-    others = [transform_points(T_lw @ f.T_world_lidar, f.points_lidar[:, :3].astype(np.float64)) for f in motion]
-    dyn = dynamic_instances(frame.points_lidar, calib, frame.image_rgb, frame_rng(cfg.seed, frame.sequence, frame.frame), others_ref=others, grid=grid,
-                            source=None if src is cfg.segmenter else src, cfg=cfg.dynamic)  # fmt: skip
+    rel = [T_lw @ f.T_world_lidar for f in motion]
+    others = [transform_points(T, f.points_lidar[:, :3].astype(np.float64)) for T, f in zip(rel, motion)]
+    dyn = dynamic_instances(frame.points_lidar, calib, frame.image_rgb, frame_rng(cfg.seed, frame.sequence, frame.frame), others_ref=others,
+                            others_origin_ref=[T[:3, 3] for T in rel], grid=grid, source=None if src is cfg.segmenter else src, cfg=cfg.dynamic)  # fmt: skip
     return ImageLabels(sparse.astype(np.float32), dense.astype(np.float32), feats.astype(np.float16), static.astype(np.int32), dyn.image_ids.astype(np.int32),
                        dyn.point_instance, dyn.point_class, dyn.nonground)  # fmt: skip
 

@@ -74,8 +74,20 @@ class GenerateSpec:
     """Longest accepted route."""
     image_format: str = "jpg"
     """Image files: ``jpg`` (CODa) or ``png`` (lossless)."""
+    num_pedestrians: int | None = None
+    """Moving pedestrians in the area (``None``: the preset's ``SimConfig.num_pedestrians``)."""
+    num_cars: int | None = None
+    """Moving cars in the area (``None``: the preset's ``SimConfig.num_cars``)."""
+
+    def to_dict(self) -> dict:
+        """The spec as recorded in ``manifest.json`` (agent counts only when overridden, so older manifests read the same)."""
+        return {k: v for k, v in asdict(self).items() if not (k in ("num_pedestrians", "num_cars") and v is None)}
 
     def __post_init__(self) -> None:
+        for name in ("num_pedestrians", "num_cars"):
+            v = getattr(self, name)
+            if v is not None and v < 0:
+                raise ValueError(f"GenerateSpec.{name} must be >= 0 (or None for the preset's), got {v}")
         if self.num_frames < 1:
             raise ValueError(f"GenerateSpec.num_frames must be >= 1, got {self.num_frames}")
         if not 0 < self.route_min_m < self.route_max_m:
@@ -148,7 +160,9 @@ def plan_drive(spec: GenerateSpec, world: World | None = None) -> SimulatedDrive
     t, poses = time_parametrise(xy, speed_mps=cfg.sim.robot_speed_mps, rate_hz=cfg.sim.frame_rate_hz)
     if len(t) < spec.num_frames:
         raise ValueError(f"route of {expert.length_m:.1f} m gives {len(t)} frames, fewer than num_frames={spec.num_frames}")
-    agents = AgentSet.spawn(world, _rng(spec.seed, 0, _AGENTS), num_pedestrians=cfg.sim.num_pedestrians, num_cars=cfg.sim.num_cars)
+    n_ped = cfg.sim.num_pedestrians if spec.num_pedestrians is None else spec.num_pedestrians
+    n_car = cfg.sim.num_cars if spec.num_cars is None else spec.num_cars
+    agents = AgentSet.spawn(world, _rng(spec.seed, 0, _AGENTS), num_pedestrians=n_ped, num_cars=n_car)
     return SimulatedDrive(spec, cfg, world, agents, np.asarray(start), np.asarray(goal), xy, float(expert.cost),
                           t[: spec.num_frames], poses[: spec.num_frames])  # fmt: skip
 
@@ -249,7 +263,7 @@ def generate_sequence(spec: GenerateSpec, out_root: str | Path, *, progress: boo
         "generator": "creste_lab.sim",
         "generator_version": GENERATOR_VERSION,
         "creste_lab_version": __version__,
-        "spec": asdict(spec),
+        "spec": spec.to_dict(),
         "files": {str(p.relative_to(root)): {"sha256": file_sha256(p), "bytes": p.stat().st_size} for p in files},
     }
     path = root / "manifest.json"

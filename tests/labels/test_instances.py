@@ -82,6 +82,44 @@ def test_moving_points():
     other = np.array([[0.1, 0, 0], [7, 0, 0.0]])
     assert moving_points(p, [other], 0.3).tolist() == [False, True]
     assert moving_points(p, [], 0.3).tolist() == [False, False]
+    with pytest.raises(ValueError, match="2 origins for 1 other scans"):
+        moving_points(p, [other], 0.3, origins_ref=[np.zeros(3), np.zeros(3)])
+
+
+def _wall(x, y=(-3, 3), z=(-1, 2), step=0.1):
+    yy, zz = np.meshgrid(np.arange(*y, step), np.arange(*z, step))
+    return np.c_[np.full(yy.size, float(x)), yy.ravel(), zz.ravel()]
+
+
+def test_seen_through_needs_every_ray_of_the_cone_to_reach_past_the_point():
+    from creste_lab.labels.instances import seen_through
+
+    o = np.zeros(3)
+    wall = _wall(10.0)
+    q = np.array([[5.0, 0.0, 0.0], [9.8, 0.0, 0.0], [0.0, 0.0, 5.0]])
+    # Free space at 5 m (the wall is 10 m away); the wall itself (within the margin); straight up: no ray, no evidence.
+    assert seen_through(q, wall, o).tolist() == [True, False, False]
+    # An occluder at 3 m in front: the space at 5 m was never observed.
+    occluder = _wall(3.0, y=(-0.5, 0.5), z=(-0.5, 0.5))
+    assert seen_through(q[:1], np.concatenate([wall, occluder]), o).tolist() == [False]
+    # Seen from another origin, the ray to (5, 0, 0) now ends at the wall behind it too.
+    assert seen_through(q[:1], wall, np.array([0.0, 2.0, 0.0])).tolist() == [True]
+    # A narrower margin than the 0.2 m to the wall makes the wall point "seen through".
+    assert seen_through(q[1:2], wall, o, margin_m=0.1).tolist() == [True]
+
+
+def test_free_space_keeps_a_mover_and_drops_a_surface_sampled_elsewhere():
+    # A canopy band the other scan sampled 0.4 m higher (another beam from another pose): unexplained within
+    # 0.3 m, but never seen through, so not moving. A point where the other scan saw the wall behind: moving.
+    canopy_now = np.c_[np.full(31, 8.0), np.linspace(-1.5, 1.5, 31), np.full(31, 1.5)]
+    canopy_then = canopy_now + [0.0, 0.0, 0.4]
+    mover = np.array([[5.0, -2.0, 0.0]])
+    other = np.concatenate([canopy_then, _wall(12.0, y=(-6, 6), z=(-1, 0.5))])
+    ref = np.concatenate([canopy_now, mover])
+    plain = moving_points(ref, [other], 0.3)
+    assert plain[:31].all() and plain[31]
+    checked = moving_points(ref, [other], 0.3, origins_ref=[np.zeros(3)])
+    assert not checked[:31].any() and checked[31]
 
 
 def test_merge_overlap_only_matches_a_surface_seen_further():
@@ -128,6 +166,7 @@ def test_dynamic_instances_find_the_moving_box_not_the_static_pole():
         img,
         r,
         others_ref=others,
+        others_origin_ref=[np.zeros(3), np.zeros(3)],
         grid=BevGrid.centred(128, 128, 0.2),
         cfg=DynamicConfig(use_people_detector=False, ransac_iterations=200),
     )
@@ -146,6 +185,12 @@ def test_dynamic_instances_find_the_moving_box_not_the_static_pole():
         ).point_instance
         == 0
     ).all()
+    # The free-space check needs the other scans' origins (and is off with motion_free_space=False).
+    with pytest.raises(ValueError, match="others_origin_ref"):
+        dynamic_instances(scan, cal, img, r, others_ref=others, cfg=DynamicConfig(use_people_detector=False, ransac_iterations=200))
+    plain = dynamic_instances(scan, cal, img, r, others_ref=others,
+                              cfg=DynamicConfig(use_people_detector=False, ransac_iterations=200, motion_free_space=False))  # fmt: skip
+    assert (plain.point_instance[n_g + n_p :][above] > 0).mean() > 0.95
     assert detect_people(img).shape == (0, 4)
     assert isinstance(FeatureGeometrySegmenter(), InstanceSource)
     with pytest.raises(ValueError, match="no points"):

@@ -106,7 +106,23 @@ def test_seeds_differ_and_repeat(tmp_path):
     assert fa[img] != fc[img]
 
 
+def test_agent_counts_override_the_preset_and_are_recorded(tmp_path):
+    from creste_lab.sim.generate import plan_drive
+
+    assert len(plan_drive(GenerateSpec(num_frames=2)).agents.tracks) == 30 + 10  # the lab preset's counts
+    crowd = plan_drive(GenerateSpec(num_frames=2, num_pedestrians=120, num_cars=0)).agents.tracks
+    assert len(crowd) == 120
+    assert "num_pedestrians" not in GenerateSpec().to_dict()  # manifests without an override read as before
+    m = generate_sequence(GenerateSpec(num_frames=1, num_pedestrians=5, num_cars=1), tmp_path / "c", progress=False)
+    spec = json.loads(m.read_text())["spec"]
+    assert (spec["num_pedestrians"], spec["num_cars"]) == (5, 1)
+    assert GenerateSpec(**spec) == GenerateSpec(num_frames=1, num_pedestrians=5, num_cars=1)
+    assert len(json.loads((tmp_path / "c" / "sim_gt" / "0" / "agents.json").read_text())["agents"]) == 6
+
+
 def test_bad_spec():
+    with pytest.raises(ValueError, match="num_pedestrians"):
+        GenerateSpec(num_pedestrians=-1)
     with pytest.raises(ValueError, match="num_frames"):
         GenerateSpec(num_frames=0)
     with pytest.raises(ValueError, match="image_format"):
