@@ -113,7 +113,7 @@ def train_encoder(
     return out
 
 
-TABLE_METRICS = ("depth_absrel", "teacher_cosine", "elevation_mae_m", "static_ari", "dynamic_iou")
+TABLE_METRICS = ("depth_absrel", "teacher_cosine", "elevation_mae_m", "static_ari", "dynamic_iou", "dynamic_iou_pooled")
 """The issue's table columns, in order (see :func:`creste_lab.encoder.evaluate.sample_metrics`)."""
 
 

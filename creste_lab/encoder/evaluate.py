@@ -101,7 +101,8 @@ def sample_metrics(out: EncoderOutput, s: EncoderSample, i: int = 0, *, generato
     ``depth_range_m`` = (near, far) restricts depth AbsRel to labels in that range (the depth bins'
     range, which the network can represent; :func:`evaluate_encoder` passes it); ``None`` = every label > 0.
     ``dynamic_cells`` is the number of true dynamic FOV cells (so a NaN / noisy IoU can be judged),
-    ``dynamic_predicted_cells`` the number of FOV cells predicted dynamic (argmax).
+    ``dynamic_predicted_cells`` the number of FOV cells predicted dynamic (argmax), ``dynamic_hit_cells``
+    the cells that are both.
     """
     g = generator or torch.Generator().manual_seed(0)
     m: dict[str, float] = {}
@@ -136,15 +137,18 @@ def sample_metrics(out: EncoderOutput, s: EncoderSample, i: int = 0, *, generato
     m["dynamic_iou"] = float((t & p).sum() / union) if t.any() else math.nan
     m["dynamic_cells"] = float(t.sum())
     m["dynamic_predicted_cells"] = float(p.sum())
+    m["dynamic_hit_cells"] = float((t & p).sum())
     return m
 
 
 def evaluate_encoder(model: CresteEncoder, source: LabelSource, keys: Sequence[tuple[str, int]] | None = None, *, batch_size: int = 2,
                      full_depth_range: bool = False) -> dict[str, float]:  # fmt: skip
-    """Mean of :func:`sample_metrics` over ``keys`` (NaN-aware; ``dynamic_cells`` and ``dynamic_predicted_cells`` are summed, ``samples`` counts).
+    """Mean of :func:`sample_metrics` over ``keys`` (NaN-aware; the ``dynamic_*_cells`` counts are summed, ``samples`` counts).
 
     Depth AbsRel is over labels inside the model's depth-bin range unless ``full_depth_range``.
-    Dynamic IoU is the mean over samples that hold at least one true dynamic cell.
+    Dynamic IoU is the mean over samples that hold at least one true dynamic cell; ``dynamic_iou_pooled``
+    is hits / (true ∪ predicted) over the FOV cells of *every* sample (false alarms in frames without a
+    mover count too), the steadier number when few cells are dynamic.
     """
     b = model.cfg.rgbd.depth_bins
     rng = None if full_depth_range else (b.min_m, b.max_m)
@@ -160,6 +164,9 @@ def evaluate_encoder(model: CresteEncoder, source: LabelSource, keys: Sequence[t
     if rows:
         res["dynamic_cells"] = float(sum(r["dynamic_cells"] for r in rows))
         res["dynamic_predicted_cells"] = float(sum(r["dynamic_predicted_cells"] for r in rows))
+        res["dynamic_hit_cells"] = float(sum(r["dynamic_hit_cells"] for r in rows))
+        union = res["dynamic_cells"] + res["dynamic_predicted_cells"] - res["dynamic_hit_cells"]
+        res["dynamic_iou_pooled"] = res["dynamic_hit_cells"] / union if res["dynamic_cells"] > 0 else math.nan
         res["dynamic_samples"] = float(sum(r["dynamic_cells"] > 0 for r in rows))
     res["samples"] = float(len(rows))
     return res

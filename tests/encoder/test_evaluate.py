@@ -46,3 +46,37 @@ def test_perfect_prediction_scores_perfectly():
 def test_embedding_to_rgb_shape():
     img = embedding_to_rgb(torch.randn(8, 5, 7))
     assert img.shape == (5, 7, 3) and img.dtype == np.uint8
+
+
+def test_pooled_dynamic_iou_counts_false_alarms_in_frames_without_movers(monkeypatch):
+    """Two frames: one with movers predicted exactly, one without movers and 3 false-alarm FOV cells.
+    The per-frame mean ignores the second frame (IoU 1.0); the pooled IoU is hits / (true ∪ predicted)."""
+    import dataclasses
+
+    from creste_lab.encoder import evaluate as ev
+    from creste_lab.encoder.model import CresteEncoder
+
+    from .conftest import tiny_encoder_config, tiny_pipeline
+
+    src = SyntheticLabels(n=2)
+    a, b = src.load("s", 0), src.load("s", 1)
+    src.samples[("s", 1)] = dataclasses.replace(b, dynamic_bev=torch.zeros_like(b.dynamic_bev))
+    fov_cells = torch.nonzero(b.fov_mask)[:3]
+    alarms = torch.zeros_like(b.dynamic_bev)
+    alarms[fov_cells[:, 0], fov_cells[:, 1]] = 1
+    masks = {0: (a.dynamic_bev > 0), 1: alarms > 0}
+
+    def fake_predict(model, samples):
+        R, C = samples[0].fov_mask.shape
+        dyn = torch.stack([torch.stack([(~masks[s.frame]).float(), masks[s.frame].float()]) for s in samples])
+        n = len(samples)
+        return EncoderOutput(RgbdOutput(torch.zeros(n), None, None, torch.ones(n, *samples[0].depth_label_m.shape[-2:]), None), torch.zeros(n), None,
+                             BevOutput(torch.randn(n, 4, R, C), dyn, torch.zeros(n, 2, R, C)))  # fmt: skip
+
+    monkeypatch.setattr(ev, "predict", fake_predict)
+    res = ev.evaluate_encoder(CresteEncoder(tiny_encoder_config(), tiny_pipeline()), src)
+    true = float(((a.dynamic_bev > 0) & a.fov_mask).sum())
+    assert true > 0
+    assert res["dynamic_iou"] == pytest.approx(1.0)
+    assert (res["dynamic_cells"], res["dynamic_hit_cells"], res["dynamic_predicted_cells"]) == (true, true, true + 3)
+    assert res["dynamic_iou_pooled"] == pytest.approx(true / (true + 3))
