@@ -4,7 +4,9 @@ Two sources implement it:
 
 - :class:`GroundTruthLabels` builds targets from the embedded world's ground truth (``sim_gt/``):
   dense depth from the true camera depth, BEV static instances / dynamic occupancy / elevation from
-  the world crop and the LiDAR's per-point classes, and a **pseudo-teacher**: a fixed random signed
+  the world crop and the LiDAR's per-point classes (the elevation's top channel capped at
+  :data:`ELEVATION_TOP_M` above the LiDAR, where the label set's elevation stops looking: a building's
+  roof 19 m up is not what a label or a prediction of the cell's top means), and a **pseudo-teacher**: a fixed random signed
   embedding of the true camera class, averaged over each feature cell. It stands in for the DINOv2
   PCA target where no teacher has run (tests, notebooks) and is documented as such; it is *not* the
   distillation target of the paper.
@@ -129,6 +131,11 @@ class _Base:
         return rgb, depth, p2p
 
 
+ELEVATION_TOP_M = 2.0
+"""Cap of the true elevation's top channel, metres above the LiDAR (the labels keep points with z < 2 m:
+``labels.bev.elevation_map``'s ``z_max_m``)."""
+
+
 class GroundTruthLabels(_Base):
     """Targets from the embedded world's ground truth (see the module docstring). Samples are cached."""
 
@@ -176,7 +183,7 @@ class GroundTruthLabels(_Base):
         inst = bev_layer(gt.world, "instance", T, grid, fill=0).astype(np.int64)
         z0 = T[2, 3]
         lo = bev_layer(gt.world, "ground_m", T, grid, fill=np.nan, reduce="min") - z0
-        hi = bev_layer(gt.world, "height_m", T, grid, fill=np.nan, reduce="max") - z0
+        hi = np.minimum(bev_layer(gt.world, "height_m", T, grid, fill=np.nan, reduce="max") - z0, ELEVATION_TOP_M)
         elev = np.stack([lo, np.maximum(hi, lo)]).astype(np.float32)
         elev[~np.isfinite(elev)] = np.inf
         raw = self.ds.scan(sequence, frame, raw=True)

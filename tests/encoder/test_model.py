@@ -153,6 +153,15 @@ class TestTargetsAndExport:
         assert s.rgb.shape == (3, 256, 306) and s.depth_label_m.shape == (64, 76) and s.teacher.shape == (8, 64, 76)
         assert 0.02 < (s.depth_m > 0).float().mean() < 0.5 and (s.depth_label_m > 0).float().mean() > 0.5
         assert s.static_bev.unique().numel() > 3 and torch.isfinite(s.elevation).any()
+        # the top channel stops where the label set's elevation does (z < 2 m above the LiDAR)
+        import inspect
+
+        from creste_lab.encoder.targets import ELEVATION_TOP_M
+        from creste_lab.labels.bev import elevation_map
+
+        assert ELEVATION_TOP_M == inspect.signature(elevation_map).parameters["z_max_m"].default
+        top = s.elevation[1][torch.isfinite(s.elevation[1])]
+        assert float(top.max()) <= ELEVATION_TOP_M and (s.elevation[1] >= s.elevation[0]).all()
         # the sparse LiDAR depth agrees with the true camera depth where both exist
         from creste_lab.sim.groundtruth import load_ground_truth
 
