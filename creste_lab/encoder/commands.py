@@ -39,6 +39,7 @@ def train_encoder(
     freeze_epochs: int | None = None,
     lr_gamma: float | None = None,
     dynamic_weighting: str = "frequency",
+    mover_depth_weight: float = 1.0,
     max_steps: int | None = None,
     resume: bool = True,
     export: bool = True,
@@ -66,6 +67,8 @@ def train_encoder(
         lr_gamma: exponential LR decay per epoch (default: the preset's, the reference's 0.98).
         dynamic_weighting: dynamic CE class weights: ``frequency`` (``1/ln(1.02 + f)`` from the training
             labels), ``sqrt_frequency`` (their square root, milder) or ``none``.
+        mover_depth_weight: factor on the depth losses of pixels on a mover (``LossWeights.mover_depth``;
+            1 = the paper; needs a label set, whose ``dynamic_image`` marks the movers).
         max_steps: stop each stage after this many steps (smoke runs).
         resume: continue from the newest checkpoint in ``out``.
         export: write the inference model and its input contract to ``out/export``.
@@ -84,6 +87,7 @@ def train_encoder(
         cfg,
         splat=dataclasses.replace(cfg.splat, mode=splat_mode),
         bev=dataclasses.replace(cfg.bev, dynamic_loss=dynamic_loss),
+        loss=dataclasses.replace(cfg.loss, mover_depth=mover_depth_weight),
         train=dataclasses.replace(cfg.train, dynamic_weighting=dynamic_weighting, **{k: v for k, v in
                                   (("batch_size", batch_size), ("freeze_epochs", freeze_epochs), ("lr_gamma", lr_gamma)) if v is not None}),  # fmt: skip
     )

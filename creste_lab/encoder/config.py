@@ -117,6 +117,14 @@ class LossWeights:
     """Dynamic CE (or SupCon)."""
     elevation: float = 3.0
     """Elevation smooth-L1 (β 0.2)."""
+    mover_depth: float = 1.0
+    """Factor on the depth CE and smooth-L1 of feature pixels on a mover (the label set's dynamic image
+    mask). 1 = the paper (every pixel alike); movers are a few % of the pixels, and a distilled student
+    trained with 1 placed them far behind where they are (``docs/encoder.md``). Departure when ≠ 1."""
+
+    def __post_init__(self) -> None:
+        if not self.mover_depth >= 0:
+            raise ValueError(f"LossWeights.mover_depth must be >= 0, got {self.mover_depth}")
 
 
 DYNAMIC_WEIGHTINGS = ("frequency", "sqrt_frequency", "none")

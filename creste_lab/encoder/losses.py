@@ -19,25 +19,36 @@ def _zero(x: Tensor) -> Tensor:
     return x.sum() * 0.0
 
 
-def depth_ce_loss(logits: Tensor, depth_label_m: Tensor, bins: DepthBins) -> Tensor:
+def depth_ce_loss(logits: Tensor, depth_label_m: Tensor, bins: DepthBins, pixel_weight: Tensor | None = None) -> Tensor:
     """Cross-entropy over depth bins on pixels with a label inside the bin range.
 
     Args:
         logits: (B, D, h, w) depth logits.
         depth_label_m: (B, h, w) dense depth label, metres (0 / out of range = ignored).
+        pixel_weight: optional (B, h, w) weights ≥ 0: the weighted mean over the labelled pixels
+            (``None``: the plain mean).
     """
     target = bins.bin_of(depth_label_m)
-    if not (target >= 0).any():
+    valid = target >= 0
+    if not valid.any():
         return _zero(logits)
-    return F.cross_entropy(logits, target.clamp(min=-100).masked_fill(target < 0, -100), ignore_index=-100)
+    if pixel_weight is None:
+        return F.cross_entropy(logits, target.masked_fill(~valid, -100), ignore_index=-100)
+    ce = F.cross_entropy(logits, target.masked_fill(~valid, -100), ignore_index=-100, reduction="none")
+    w = pixel_weight.to(ce.dtype) * valid
+    return (ce * w).sum() / w.sum().clamp_min(1e-12)
 
 
-def depth_l1_loss(depth_m: Tensor, depth_label_m: Tensor, bins: DepthBins, beta: float = 0.5) -> Tensor:
-    """Smooth-L1 (β = 0.5 m) between the *metric* predicted depth and the label, on valid pixels."""
+def depth_l1_loss(depth_m: Tensor, depth_label_m: Tensor, bins: DepthBins, beta: float = 0.5, pixel_weight: Tensor | None = None) -> Tensor:
+    """Smooth-L1 (β = 0.5 m) between the *metric* predicted depth and the label, on valid pixels
+    (weighted mean with ``pixel_weight``, as :func:`depth_ce_loss`)."""
     valid = bins.bin_of(depth_label_m) >= 0
     if not valid.any():
         return _zero(depth_m)
-    return F.smooth_l1_loss(depth_m[valid], depth_label_m[valid], beta=beta)
+    if pixel_weight is None:
+        return F.smooth_l1_loss(depth_m[valid], depth_label_m[valid], beta=beta)
+    w = pixel_weight[valid].to(depth_m.dtype)
+    return (F.smooth_l1_loss(depth_m[valid], depth_label_m[valid], beta=beta, reduction="none") * w).sum() / w.sum().clamp_min(1e-12)
 
 
 def distill_loss(pred: Tensor, target: Tensor) -> Tensor:

@@ -70,6 +70,9 @@ class EncoderSample:
     """(2, rows, cols) float32 (min z, max z) in the ego frame, metres, +inf unknown."""
     fov_mask: Tensor
     """(rows, cols) bool camera FOV trapezoid."""
+    dynamic_mask: Tensor | None = None
+    """(h, w) bool feature pixels on a mover (the label set's dynamic image mask; the true classes for
+    :class:`GroundTruthLabels`); ``None`` where the source has none."""
 
 
 class LabelSource(Protocol):
@@ -87,7 +90,10 @@ class LabelSource(Protocol):
 def collate(samples: list[EncoderSample]) -> dict[str, Tensor]:
     """Stack samples into a batch dict of tensors (keys = the tensor fields)."""
     names = ("rgb", "depth_m", "p2p", "depth_label_m", "teacher", "static_bev", "dynamic_bev", "elevation", "fov_mask")
-    return {n: torch.stack([getattr(s, n) for s in samples]) for n in names}
+    batch = {n: torch.stack([getattr(s, n) for s in samples]) for n in names}
+    if all(s.dynamic_mask is not None for s in samples):
+        batch["dynamic_mask"] = torch.stack([s.dynamic_mask for s in samples])
+    return batch
 
 
 def sparse_depth_image(frame: SensorFrame) -> np.ndarray:
@@ -194,8 +200,9 @@ class GroundTruthLabels(_Base):
         dyn_map = np.zeros(grid.shape, np.int64)
         rc, inside = grid.world_to_index(pts[dyn, :2])
         dyn_map[rc[inside, 0], rc[inside, 1]] = 1
+        movers = _feature_sample(np.isin(terr, [int(c) for c in DYNAMIC_CLASSES]), self.down, self.h, self.w)
         s = EncoderSample(sequence, frame, rgb, depth, p2p, torch.from_numpy(dense), teacher, torch.from_numpy(inst),
-                          torch.from_numpy(dyn_map), torch.from_numpy(elev), self.fov)  # fmt: skip
+                          torch.from_numpy(dyn_map), torch.from_numpy(elev), self.fov, torch.from_numpy(movers))  # fmt: skip
         self._cache[key] = s
         return s
 
@@ -237,8 +244,9 @@ class LabelSetLabels(_Base):
         if teacher.shape != (self.K, self.h, self.w):
             raise ValueError(f"{path}: teacher_pca is {tuple(teacher.shape)}, the encoder expects {(self.K, self.h, self.w)}")
         dyn = torch.from_numpy((lab["dynamic_bev"][1] > 0).astype(np.int64))
+        movers = torch.from_numpy(_feature_sample(lab["dynamic_image"] > 0, self.down, self.h, self.w)) if "dynamic_image" in lab else None
         return EncoderSample(sequence, frame, rgb, depth, p2p, torch.from_numpy(dense), teacher, torch.from_numpy(lab["static_bev"].astype(np.int64)),
-                             dyn, torch.from_numpy(lab["elevation"].astype(np.float32)), self.fov)  # fmt: skip
+                             dyn, torch.from_numpy(lab["elevation"].astype(np.float32)), self.fov, movers)  # fmt: skip
 
 
 class TeacherFrom:

@@ -53,6 +53,7 @@ def compute_losses(model: CresteEncoder, batch: dict[str, torch.Tensor], stage: 
 
     Stage 1: ``0.5·CE_depth + 0.1·SmoothL1(metric depth) + 1.0·MSE(teacher)`` (f_rgbd only).
     Stage 2: ``1·SupCon(static) + 2·dynamic + 2·MSE(teacher) + 0.5·CE_depth + 0.1·SmoothL1 + 3·elevation``.
+    With ``cfg.loss.mover_depth`` ≠ 1 the depth terms weight pixels on a mover (``batch["dynamic_mask"]``) by it.
     ``dynamic_weights`` (one per dynamic class) weights the dynamic CE (:func:`resolve_dynamic_weights`).
     """
     cfg = model.cfg
@@ -64,8 +65,13 @@ def compute_losses(model: CresteEncoder, batch: dict[str, torch.Tensor], stage: 
     else:
         full = model(batch["rgb"], batch["depth_m"], batch["p2p"], teacher=batch["teacher"])
         rgbd = full.rgbd
-    terms["depth_ce"] = w.depth_ce * depth_ce_loss(rgbd.depth_logits, batch["depth_label_m"], bins)
-    terms["depth_l1"] = w.depth_l1 * depth_l1_loss(rgbd.depth_m, batch["depth_label_m"], bins)
+    pw = None
+    if w.mover_depth != 1.0:
+        if "dynamic_mask" not in batch:
+            raise ValueError("LossWeights.mover_depth != 1 needs samples with a dynamic_mask (a label set with dynamic_image)")
+        pw = 1.0 + (w.mover_depth - 1.0) * batch["dynamic_mask"].float()
+    terms["depth_ce"] = w.depth_ce * depth_ce_loss(rgbd.depth_logits, batch["depth_label_m"], bins, pixel_weight=pw)
+    terms["depth_l1"] = w.depth_l1 * depth_l1_loss(rgbd.depth_m, batch["depth_label_m"], bins, pixel_weight=pw)
     if rgbd.semantic is not None:
         terms["distill"] = (w.distill_stage1 if stage == 1 else w.distill) * distill_loss(rgbd.semantic, batch["teacher"])
     if stage == 2:

@@ -84,6 +84,44 @@ class TestDynamicWeightsInTraining:
         torch.testing.assert_close(weighted, manual)
         assert not torch.isclose(weighted, plain)
 
+    def test_mover_depth_weight_is_a_weighted_mean_over_labelled_pixels(self, synthetic):
+        import dataclasses
+
+        from creste_lab.encoder.losses import depth_ce_loss, depth_l1_loss
+
+        m = _model()
+        samples = [synthetic.load("s", i) for i in range(2)]
+        batch = collate(samples)
+        assert "dynamic_mask" not in batch  # the synthetic source has no mover mask
+        m.cfg = dataclasses.replace(m.cfg, loss=dataclasses.replace(m.cfg.loss, mover_depth=5.0))
+        with pytest.raises(ValueError, match="dynamic_mask"):
+            compute_losses(m, batch, 1)
+        with pytest.raises(ValueError, match="mover_depth"):
+            dataclasses.replace(m.cfg.loss, mover_depth=-1.0)
+        mask = torch.zeros_like(samples[0].depth_label_m, dtype=torch.bool)
+        mask[:4] = True
+        batch = collate([dataclasses.replace(s, dynamic_mask=mask) for s in samples])
+        m.eval()
+        out = m.rgbd(batch["rgb"], batch["depth_m"])
+        bins = m.cfg.rgbd.depth_bins
+        target = bins.bin_of(batch["depth_label_m"])
+        valid = target >= 0
+        ce = F.cross_entropy(out.depth_logits, target.masked_fill(~valid, -100), ignore_index=-100, reduction="none")
+        w = torch.where(batch["dynamic_mask"], 5.0, 1.0)
+        want_ce = (ce * w)[valid].sum() / w[valid].sum()
+        l1 = F.smooth_l1_loss(out.depth_m, batch["depth_label_m"], beta=0.5, reduction="none")
+        want_l1 = (l1 * w)[valid].sum() / w[valid].sum()
+        got = compute_losses(m, batch, 1)
+        torch.testing.assert_close(got["depth_ce"], m.cfg.loss.depth_ce * want_ce)
+        torch.testing.assert_close(got["depth_l1"], m.cfg.loss.depth_l1 * want_l1)
+        # uniform weights are the plain mean
+        ones = torch.ones_like(batch["depth_label_m"])
+        torch.testing.assert_close(depth_ce_loss(out.depth_logits, batch["depth_label_m"], bins, ones),
+                                   depth_ce_loss(out.depth_logits, batch["depth_label_m"], bins))  # fmt: skip
+        torch.testing.assert_close(depth_l1_loss(out.depth_m, batch["depth_label_m"], bins, pixel_weight=ones),
+                                   depth_l1_loss(out.depth_m, batch["depth_label_m"], bins))  # fmt: skip
+        assert not torch.isclose(got["depth_ce"], m.cfg.loss.depth_ce * ce[valid].mean())
+
     def test_train_stage_uses_and_records_frequency_weights(self, tmp_path, synthetic):
         m = _model()
         train_stage(m, synthetic, tmp_path, stage=2, epochs=1, max_steps=1, progress=False)

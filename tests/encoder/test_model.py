@@ -160,6 +160,7 @@ class TestTargetsAndExport:
         from creste_lab.labels.bev import elevation_map
 
         assert ELEVATION_TOP_M == inspect.signature(elevation_map).parameters["z_max_m"].default
+        assert s.dynamic_mask.shape == (64, 76) and s.dynamic_mask.dtype == torch.bool
         top = s.elevation[1][torch.isfinite(s.elevation[1])]
         assert float(top.max()) <= ELEVATION_TOP_M and (s.elevation[1] >= s.elevation[0]).all()
         # the sparse LiDAR depth agrees with the true camera depth where both exist
@@ -209,6 +210,14 @@ def test_label_set_source_reads_the_writer_layout(tmp_path):
     assert src.keys() == [("0", 5)]  # keyframes with a label file only
     s = src.load("0", 5)
     assert float(s.depth_label_m.mean()) == pytest.approx(5.0) and s.teacher.dtype == torch.float32
+    assert s.dynamic_mask is None  # no dynamic_image in this file
+    # the dynamic image mask, sampled at the feature-pixel centres (rows 4i + 2, cols 4j + 2)
+    arrays["dynamic_image"] = np.zeros((256, 306), np.uint16)
+    arrays["dynamic_image"][10, 6] = 3  # feature pixel (2, 1)
+    arrays["dynamic_image"][11, 6] = 3  # not a centre: ignored
+    np.savez(tmp_path / "0" / "labels" / "5.npz", **arrays)
+    m = src.load("0", 5).dynamic_mask
+    assert m.shape == (64, 76) and m.dtype == torch.bool and torch.nonzero(m).tolist() == [[2, 1]]
     del arrays["teacher_pca"]
     np.savez(tmp_path / "0" / "labels" / "5.npz", **arrays)
     with pytest.raises(MissingLabelError, match="teacher_pca"):
