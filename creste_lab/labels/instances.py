@@ -410,8 +410,8 @@ def moving_points(
     radius_m: float,
     *,
     origins_ref: Sequence[np.ndarray] | None = None,
-    cone_deg: float = 3.0,
-    margin_m: float = 0.5,
+    cone_deg: float = DynamicConfig.free_space_cone_deg,
+    margin_m: float = DynamicConfig.free_space_margin_m,
 ) -> np.ndarray:
     """(N,) bool: points no other scan explains, and (with ``origins_ref``) that another scan saw through.
 
@@ -449,8 +449,8 @@ def moving_points(
     return moving
 
 
-def seen_through(points_ref: np.ndarray, other_ref: np.ndarray, origin_ref: np.ndarray, *, cone_deg: float = 3.0, margin_m: float = 0.5,
-                 neighbours: int = 16) -> np.ndarray:  # fmt: skip
+def seen_through(points_ref: np.ndarray, other_ref: np.ndarray, origin_ref: np.ndarray, *, cone_deg: float = DynamicConfig.free_space_cone_deg,
+                 margin_m: float = DynamicConfig.free_space_margin_m, neighbours: int = 16) -> np.ndarray:  # fmt: skip
     """(N,) bool: the other scan observed the space of each point as free.
 
     The other scan's returns are looked at from its own origin: those whose direction lies within
