@@ -180,6 +180,7 @@ class GroundTruthLabels(_Base):
         rgb, depth, p2p = self._sensor(fr)
         dense = _feature_sample(g["camera_depth_mm"].astype(np.float32) / 1000.0, self.down, self.h, self.w)
         terr = g["camera_terrain"].astype(np.int64)
+        dyn_ids = [int(c) for c in DYNAMIC_CLASSES]
         hh, ww = self.h * self.down, self.w * self.down
         blocks = terr[:hh, :ww].reshape(self.h, self.down, self.w, self.down).transpose(0, 2, 1, 3).reshape(self.h, self.w, -1)
         onehot = (blocks[..., None] == np.arange(_NUM_TERRAIN)).mean(2).astype(np.float32)
@@ -196,11 +197,11 @@ class GroundTruthLabels(_Base):
         valid = ~np.all(raw[:, :4] == 0, axis=1)  # the no-return rule of valid_returns, kept as a mask to align labels
         pts = raw[valid, :3]
         cls = g["lidar_terrain"][valid] if len(g["lidar_terrain"]) == len(raw) else g["lidar_terrain"][: len(pts)]
-        dyn = np.isin(cls, [int(c) for c in DYNAMIC_CLASSES])
+        dyn = np.isin(cls, dyn_ids)
         dyn_map = np.zeros(grid.shape, np.int64)
         rc, inside = grid.world_to_index(pts[dyn, :2])
         dyn_map[rc[inside, 0], rc[inside, 1]] = 1
-        movers = _feature_sample(np.isin(terr, [int(c) for c in DYNAMIC_CLASSES]), self.down, self.h, self.w)
+        movers = _feature_sample(np.isin(terr, dyn_ids), self.down, self.h, self.w)
         s = EncoderSample(sequence, frame, rgb, depth, p2p, torch.from_numpy(dense), teacher, torch.from_numpy(inst),
                           torch.from_numpy(dyn_map), torch.from_numpy(elev), self.fov, torch.from_numpy(movers))  # fmt: skip
         self._cache[key] = s

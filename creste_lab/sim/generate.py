@@ -54,6 +54,10 @@ GENERATOR_VERSION = "1"
 _ROUTE, _AGENTS, _CAMERA, _LIDAR, _GPS = range(5)
 
 
+_AGENT_COUNTS = ("num_pedestrians", "num_cars")
+"""The :class:`GenerateSpec` fields that override the preset's agent counts (``None`` = the preset's)."""
+
+
 @dataclass(frozen=True)
 class GenerateSpec:
     """Everything that determines a generated sequence."""
@@ -81,10 +85,10 @@ class GenerateSpec:
 
     def to_dict(self) -> dict:
         """The spec as recorded in ``manifest.json`` (agent counts only when overridden, so older manifests read the same)."""
-        return {k: v for k, v in asdict(self).items() if not (k in ("num_pedestrians", "num_cars") and v is None)}
+        return {k: v for k, v in asdict(self).items() if not (k in _AGENT_COUNTS and v is None)}
 
     def __post_init__(self) -> None:
-        for name in ("num_pedestrians", "num_cars"):
+        for name in _AGENT_COUNTS:
             v = getattr(self, name)
             if v is not None and v < 0:
                 raise ValueError(f"GenerateSpec.{name} must be >= 0 (or None for the preset's), got {v}")
