@@ -21,8 +21,8 @@ import argparse
 import time
 
 import torch
-from timing import median_time_s
 import torch.nn.functional as F
+from timing import median_time_s
 
 from creste_lab.reward.mdp import (
     ACTION_DELTAS,
