@@ -573,14 +573,12 @@ def dynamic_instances(
         boxes = detect_people(img)
         if len(boxes):
             seg = source.box_masks(img, boxes) if source is not None else [_box_mask(b, H, W) for b in boxes]
-            u = np.floor(proj.uv[:, 0]).astype(np.int64, copy=False) if proj is not None else None
             for m in seg:
                 sel = np.zeros(len(q), bool)
                 k = proj.kept
                 sel[k] = m[np.floor(proj.uv[k, 1]).astype(int), np.floor(proj.uv[k, 0]).astype(int)]
                 if sel.sum() >= 3:
                     masks.append((sel, 1))
-            del u
     if cfg.use_motion and len(q) and others_ref:
         mov = moving_points(q, others_ref, cfg.motion_radius_m, origins_ref=others_origin_ref if cfg.motion_free_space else None,
                             cone_deg=cfg.free_space_cone_deg, margin_m=cfg.free_space_margin_m)  # fmt: skip
