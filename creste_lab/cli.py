@@ -118,6 +118,7 @@ def sim_generate(
     image_format: str = "jpg",
     num_pedestrians: int | None = None,
     num_cars: int | None = None,
+    robot_clearance_m: float | None = None,
 ) -> None:
     """Render a sequence of the embedded world into OUT (CODa layout + ground truth + manifest).
 
@@ -131,11 +132,12 @@ def sim_generate(
         image_format: 'jpg' (as CODa) or 'png'.
         num_pedestrians: Moving pedestrians in the area (default: the preset's 30).
         num_cars: Moving cars in the area (default: the preset's 10).
+        robot_clearance_m: Agents step aside to keep this distance (m) from the robot (default: they ignore it).
     """
     from creste_lab.sim.generate import GenerateSpec, generate_sequence
 
     spec = GenerateSpec(preset=preset, area=area, seed=seed, num_frames=num_frames, sequence=sequence, image_format=image_format,
-                        num_pedestrians=num_pedestrians, num_cars=num_cars)  # fmt: skip
+                        num_pedestrians=num_pedestrians, num_cars=num_cars, robot_clearance_m=robot_clearance_m)  # fmt: skip
     print(f"manifest: {generate_sequence(spec, out).resolve()}")
 
 

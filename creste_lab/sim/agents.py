@@ -28,7 +28,7 @@ import numpy as np
 
 from creste_lab.sim.scene import AgentBox, Terrain, World
 
-__all__ = ["DEFAULT_ID_BASE", "DRIVABLE", "WALKABLE", "AgentSet", "AgentTrack"]
+__all__ = ["DEFAULT_ID_BASE", "DRIVABLE", "WALKABLE", "AgentSet", "AgentTrack", "keep_clear_of"]
 
 logger = logging.getLogger(__name__)
 
@@ -49,6 +49,47 @@ _CAR_PALETTE = (
     (90, 90, 95),
     (60, 95, 60),
 )
+
+
+def keep_clear_of(boxes: Sequence[AgentBox], robot_xy: Sequence[float], clearance_m: float) -> list[AgentBox]:
+    """Agents step aside for the robot: a box nearer than ``clearance_m`` to the robot's centre moves sideways.
+
+    The tracks ignore the robot, so in a crowd they walk straight through it. Here a box passes the
+    robot the way a person does: it moves across its heading, away from the robot's side, until its
+    nearest point is exactly ``clearance_m`` from ``robot_xy``. In the box frame (robot at ``(lx, ly)``,
+    half-extents ``a, b``) the lateral gap it keeps is ``b + sqrt(c² − max(0, |lx| − a)²)``, which is
+    continuous along the track, so an agent walking past the robot still moves smoothly from frame to
+    frame. Only where the robot crosses an agent's own line while it is that near does the agent switch
+    sides (a jump of at most twice that gap). Heading and size are kept; boxes already clear are
+    returned unchanged (the same objects). A sideways step may cross walkable or drivable cells.
+
+    Example:
+        >>> b = AgentBox(Terrain.PEDESTRIAN, 1, (0.0, 0.5), 0.0, 0.4, 0.4, 1.7, (0, 0, 0))
+        >>> keep_clear_of([b], (0.0, 0.0), 1.0)[0].xy_m  # 0.2 half-width + 1.0 clearance to the left
+        (0.0, 1.2)
+    """
+    if not clearance_m >= 0:
+        raise ValueError(f"keep_clear_of: clearance_m must be >= 0, got {clearance_m}")
+    px, py = (float(v) for v in robot_xy)
+    out: list[AgentBox] = []
+    for b in boxes:
+        c, s = math.cos(b.yaw_rad), math.sin(b.yaw_rad)
+        dx, dy = px - b.xy_m[0], py - b.xy_m[1]
+        lx, ly = c * dx + s * dy, -s * dx + c * dy  # the robot in the box frame
+        ha, hb = 0.5 * b.length_m, 0.5 * b.width_m
+        along = max(0.0, abs(lx) - ha)
+        if along >= clearance_m:
+            out.append(b)
+            continue
+        gap = hb + math.sqrt(clearance_m**2 - along**2)
+        if abs(ly) >= gap:
+            out.append(b)
+            continue
+        side = 1.0 if ly <= 0 else -1.0  # the box moves to the side away from the robot (its left when level)
+        move = side * (gap - abs(ly))
+        x, y = b.xy_m[0] - s * move, b.xy_m[1] + c * move
+        out.append(replace(b, xy_m=(round(x, 12), round(y, 12))))
+    return out
 
 
 # --------------------------------------------------------------------------------------------

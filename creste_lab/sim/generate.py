@@ -7,7 +7,9 @@ RGB images, LiDAR sweeps, 10 Hz poses, timestamps and noisy GPS in the CODa layo
 - ``world.npz``: the world rasters cropped to the route (terrain, instance, ground, height, overhang,
   cost) and the crop's grid;
 - ``expert.npz``: the expert path (polyline), its true cost, the route's start and goal;
-- ``agents.json``: the moving agents (their boxes at any time are a pure function of the spec);
+- ``agents.json``: the moving agents' tracks (their boxes at any time are a pure function of the spec;
+  with ``robot_clearance_m`` set, :func:`~creste_lab.sim.agents.keep_clear_of` then moves those near
+  the robot at render time);
 - ``frames/{frame}.npz``: per-frame camera depth (mm), camera class and instance images, and the
   LiDAR's per-point class and instance.
 
@@ -34,7 +36,7 @@ from creste_lab.data.atomic import atomic_write_bytes
 from creste_lab.data.coda import CodaWriter
 from creste_lab.data.npz import npz_bytes
 from creste_lab.geometry import intrinsics_from_fov, se3_inverse
-from creste_lab.sim.agents import AgentSet
+from creste_lab.sim.agents import AgentSet, keep_clear_of
 from creste_lab.sim.areas import get_area
 from creste_lab.sim.expert import plan_expert_path, sample_route, smooth_path, time_parametrise
 from creste_lab.sim.gps import simulate_gps
@@ -56,6 +58,8 @@ _ROUTE, _AGENTS, _CAMERA, _LIDAR, _GPS = range(5)
 
 _AGENT_COUNTS = ("num_pedestrians", "num_cars")
 """The :class:`GenerateSpec` fields that override the preset's agent counts (``None`` = the preset's)."""
+_OPTIONAL = _AGENT_COUNTS + ("robot_clearance_m",)
+"""The :class:`GenerateSpec` fields a manifest records only when set (older manifests read the same)."""
 
 
 @dataclass(frozen=True)
@@ -82,16 +86,21 @@ class GenerateSpec:
     """Moving pedestrians in the area (``None``: the preset's ``SimConfig.num_pedestrians``)."""
     num_cars: int | None = None
     """Moving cars in the area (``None``: the preset's ``SimConfig.num_cars``)."""
+    robot_clearance_m: float | None = None
+    """Agents step aside to keep this distance from the robot's centre (:func:`~creste_lab.sim.agents.keep_clear_of`);
+    ``None`` = they ignore the robot and may walk through it, as before (the bundled sample's setting)."""
 
     def to_dict(self) -> dict:
-        """The spec as recorded in ``manifest.json`` (agent counts only when overridden, so older manifests read the same)."""
-        return {k: v for k, v in asdict(self).items() if not (k in _AGENT_COUNTS and v is None)}
+        """The spec as recorded in ``manifest.json`` (optional fields only when set, so older manifests read the same)."""
+        return {k: v for k, v in asdict(self).items() if not (k in _OPTIONAL and v is None)}
 
     def __post_init__(self) -> None:
         for name in _AGENT_COUNTS:
             v = getattr(self, name)
             if v is not None and v < 0:
                 raise ValueError(f"GenerateSpec.{name} must be >= 0 (or None for the preset's), got {v}")
+        if self.robot_clearance_m is not None and not self.robot_clearance_m >= 0:
+            raise ValueError(f"GenerateSpec.robot_clearance_m must be >= 0 (or None), got {self.robot_clearance_m}")
         if self.num_frames < 1:
             raise ValueError(f"GenerateSpec.num_frames must be >= 1, got {self.num_frames}")
         if not 0 < self.route_min_m < self.route_max_m:
@@ -190,20 +199,25 @@ def render_frame(drive: SimulatedDrive, k: int, calib: Calibration | None = None
     """
     spec = drive.spec
     t = float(drive.timestamps_s[k])
-    T_wl, lid, cam = render_sensors(drive.world, drive.agents, drive.poses_xyyaw[k], t, drive.config, spec.seed, k)
+    T_wl, lid, cam = render_sensors(drive.world, drive.agents, drive.poses_xyyaw[k], t, drive.config, spec.seed, k,
+                                    robot_clearance_m=spec.robot_clearance_m)  # fmt: skip
     calib = drive.calibration() if calib is None else calib
     frame = SensorFrame(spec.sequence, k, t, cam.image_rgb, lid.sweep[lid.valid], calib, T_wl, gps)
     return frame, lid, cam
 
 
-def render_sensors(world: World, agents: AgentSet | None, pose_xyyaw: np.ndarray, t_s: float, cfg: PipelineConfig, seed: int, k: int):
+def render_sensors(world: World, agents: AgentSet | None, pose_xyyaw: np.ndarray, t_s: float, cfg: PipelineConfig, seed: int, k: int,
+                   *, robot_clearance_m: float | None = None):  # fmt: skip
     """Camera and LiDAR of the rig at a robot pose ``(x, y, yaw)`` and time: ``(T_world_lidar, LidarRender, CameraRender)``.
 
     The noise of render ``k`` comes from the ``(seed, k)`` streams, so a closed-loop caller that numbers
-    its renders gets reproducible sensors.
+    its renders gets reproducible sensors. With ``robot_clearance_m`` the agents step aside for the
+    robot (:func:`~creste_lab.sim.agents.keep_clear_of`).
     """
     T_wl, T_lc = rig_at(world, pose_xyyaw, cfg)
     boxes = agents.boxes_at(float(t_s)) if agents is not None else []
+    if robot_clearance_m is not None:
+        boxes = keep_clear_of(boxes, pose_xyyaw[:2], robot_clearance_m)
     win = scene_window(world, T_wl[:2, 3], max(cfg.lidar.max_range_m, 40.0), boxes)
     lid = render_lidar(win, T_wl, cfg.lidar, rng=_rng(seed, k, _LIDAR))
     cam = render_camera(win, world, T_wl @ T_lc, cfg.camera, rng=_rng(seed, k, _CAMERA))

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from creste_lab.sim.agents import DEFAULT_ID_BASE, DRIVABLE, WALKABLE, AgentSet, AgentTrack
+from creste_lab.sim.agents import DEFAULT_ID_BASE, DRIVABLE, WALKABLE, AgentSet, AgentTrack, keep_clear_of
 from creste_lab.sim.scene import AgentBox, Terrain, World
 
 TIMES = np.arange(0.0, 90.0, 0.1)
@@ -183,3 +183,42 @@ class TestAgentSet:
             AgentSet((tr, tr))
         with pytest.raises(ValueError, match="id_base"):
             AgentSet((tr,), id_base=DEFAULT_ID_BASE + 1)
+
+
+def _box_distance(box: AgentBox, p) -> float:
+    """Distance from a point to a box (0 inside), written independently of keep_clear_of."""
+    c, s = math.cos(box.yaw_rad), math.sin(box.yaw_rad)
+    d = np.asarray(p, float) - np.asarray(box.xy_m)
+    local = np.array([[c, s], [-s, c]]) @ d
+    out = np.maximum(np.abs(local) - [box.length_m / 2, box.width_m / 2], 0.0)
+    return float(np.hypot(*out))
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.floats(-5, 5), st.floats(-5, 5), st.floats(-math.pi, math.pi), st.floats(0.3, 4.7), st.floats(0.3, 1.9), st.floats(0.0, 2.0),
+)  # fmt: skip
+def test_keep_clear_of_puts_near_boxes_exactly_at_the_clearance_and_leaves_others(x, y, yaw, length, width, clearance):
+    b = AgentBox(Terrain.CAR, 7, (x, y), yaw, length, width, 1.5, (1, 2, 3))
+    (out,) = keep_clear_of([b], (0.0, 0.0), clearance)
+    if _box_distance(b, (0.0, 0.0)) >= clearance:
+        assert out is b
+    else:
+        assert _box_distance(out, (0.0, 0.0)) == pytest.approx(clearance, abs=1e-9)
+        assert dataclasses.replace(out, xy_m=b.xy_m) == b  # only the centre moves
+        shift = np.asarray(out.xy_m) - b.xy_m
+        assert abs(np.dot(shift, [math.cos(yaw), math.sin(yaw)])) < 1e-9  # sideways, across the heading
+
+
+def test_a_pedestrian_walking_past_the_robot_steps_aside_smoothly():
+    # walks along +x, 0.3 m left of the robot's centre, past a robot standing at the origin
+    xs = np.arange(-4.0, 4.0, 0.01)
+    boxes = [AgentBox(Terrain.PEDESTRIAN, 1, (float(x), 0.3), 0.0, 0.5, 0.5, 1.7, (0, 0, 0)) for x in xs]
+    moved = keep_clear_of(boxes, (0.0, 0.0), 1.0)
+    y = np.array([m.xy_m[1] for m in moved])
+    assert min(_box_distance(m, (0.0, 0.0)) for m in moved) == pytest.approx(1.0)
+    assert y.max() == pytest.approx(1.25)  # half-width 0.25 + clearance 1.0 while level with the robot
+    assert np.abs(np.diff(y)).max() < 0.1  # no jump between 1 cm steps
+    assert np.array_equal(y[np.abs(xs) > 1.26], np.full((np.abs(xs) > 1.26).sum(), 0.3))  # far away: on its own line
+    with pytest.raises(ValueError, match="clearance_m"):
+        keep_clear_of(boxes, (0.0, 0.0), -1.0)

@@ -134,3 +134,28 @@ def test_bad_spec():
 @pytest.mark.slow
 def test_sample_regenerates_byte_for_byte():
     assert verify_manifest(sample_root()) == []
+
+
+def test_robot_clearance_keeps_agents_off_the_robot_and_is_recorded(tmp_path):
+    from creste_lab.sim.generate import plan_drive, render_sensors
+    from creste_lab.sim.scene import DYNAMIC_CLASSES
+
+    spec = GenerateSpec(num_frames=40, num_pedestrians=300, num_cars=0, robot_clearance_m=1.0)
+    assert "robot_clearance_m" not in GenerateSpec().to_dict()
+    assert spec.to_dict()["robot_clearance_m"] == 1.0
+    drive = plan_drive(spec)
+    dyn = [int(c) for c in DYNAMIC_CLASSES]
+    nearest = {None: np.inf, 1.0: np.inf}
+    for k in range(0, 40, 4):
+        t, pose = float(drive.timestamps_s[k]), drive.poses_xyyaw[k]
+        for clearance in nearest:
+            T_wl, lid, _ = render_sensors(drive.world, drive.agents, pose, t, drive.config, spec.seed, k, robot_clearance_m=clearance)
+            on_agent = lid.valid & np.isin(lid.terrain, dyn)
+            if on_agent.any():
+                nearest[clearance] = min(nearest[clearance], float(np.hypot(*lid.sweep[on_agent, :2].T).min()))
+    # the LiDAR sits above the robot's centre; agents are burnt into the 0.1 m world raster as whole cells
+    # (up to a half-diagonal, 0.07 m, nearer than the box) and ranges are noisy
+    assert nearest[1.0] >= 1.0 - 0.15
+    assert nearest[None] < 0.5  # without the rule the crowd walks into the robot
+    with pytest.raises(ValueError, match="robot_clearance_m"):
+        GenerateSpec(robot_clearance_m=-0.5)
