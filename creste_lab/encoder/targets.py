@@ -35,7 +35,18 @@ from creste_lab.encoder.model import feature_p2p
 from creste_lab.geometry import project_lidar_to_image
 from creste_lab.types import SensorFrame
 
-__all__ = ["EncoderSample", "LabelSource", "MissingLabelError", "GroundTruthLabels", "LabelSetLabels", "TeacherFrom", "collate", "sparse_depth_image"]
+__all__ = [
+    "EncoderSample",
+    "LabelSource",
+    "MissingLabelError",
+    "GroundTruthLabels",
+    "LabelSetLabels",
+    "TeacherFrom",
+    "collate",
+    "sparse_depth_image",
+    "dilate_dynamic",
+    "DYNAMIC_DILATION_M",
+]
 
 log = logging.getLogger(__name__)
 
@@ -109,10 +120,37 @@ def _feature_sample(img: np.ndarray, ds: int, h: int, w: int) -> np.ndarray:
     return img[np.ix_(r, c)]
 
 
+DYNAMIC_DILATION_M = 0.2
+"""Half-width of the loader-time max-pool dilation of the dynamic BEV target (``REFERENCE.md`` §2.9: a 5×5
+max-pool at 0.1 m cells). In metres, so every preset covers the same ground: 5×5 at ``paper``, 3×3 at
+``lab``'s 0.2 m. A LiDAR samples a mover's near surface only (an arc one cell thick); the dilation makes
+the target the mover's footprint, which the head can be asked to find."""
+
+
+def dilate_dynamic(dynamic: Tensor, resolution_m: float, half_width_m: float = DYNAMIC_DILATION_M) -> Tensor:
+    """Max-pool dilation of a (rows, cols) dynamic class map by ``round(half_width / resolution)`` cells each way.
+
+    Example:
+        >>> d = torch.zeros(4, 4, dtype=torch.long); d[1, 1] = 1
+        >>> dilate_dynamic(d, 0.2).tolist()
+        [[1, 1, 1, 0], [1, 1, 1, 0], [1, 1, 1, 0], [0, 0, 0, 0]]
+    """
+    if dynamic.ndim != 2:
+        raise ValueError(f"dilate_dynamic: expected a (rows, cols) map, got {tuple(dynamic.shape)}")
+    if not half_width_m >= 0 or not resolution_m > 0:
+        raise ValueError(f"dilate_dynamic: need half_width_m >= 0 and resolution_m > 0, got {half_width_m}, {resolution_m}")
+    r = int(round(half_width_m / resolution_m))
+    if r == 0:
+        return dynamic
+    pooled = torch.nn.functional.max_pool2d(dynamic[None, None].double(), 2 * r + 1, stride=1, padding=r)
+    return pooled[0, 0].to(dynamic.dtype)
+
+
 class _Base:
     def __init__(self, root: str | Path, pipeline: PipelineConfig, *, teacher_channels: int, feature_downsample: int = 4,
-                 sequences: list[str] | None = None, frame_stride: int = 1) -> None:  # fmt: skip
+                 sequences: list[str] | None = None, frame_stride: int = 1, dynamic_dilation_m: float = DYNAMIC_DILATION_M) -> None:  # fmt: skip
         self.root = Path(root)
+        self.dynamic_dilation_m = dynamic_dilation_m
         self.ds = CodaDataset(self.root)
         self.pipeline = pipeline
         self.K = teacher_channels
@@ -146,8 +184,9 @@ class GroundTruthLabels(_Base):
     """Targets from the embedded world's ground truth (see the module docstring). Samples are cached."""
 
     def __init__(self, root: str | Path, pipeline: PipelineConfig, *, teacher_channels: int, feature_downsample: int = 4,
-                 sequences: list[str] | None = None, frame_stride: int = 1, seed: int = 0) -> None:  # fmt: skip
-        super().__init__(root, pipeline, teacher_channels=teacher_channels, feature_downsample=feature_downsample, sequences=sequences, frame_stride=frame_stride)
+                 sequences: list[str] | None = None, frame_stride: int = 1, seed: int = 0, dynamic_dilation_m: float = DYNAMIC_DILATION_M) -> None:  # fmt: skip
+        super().__init__(root, pipeline, teacher_channels=teacher_channels, feature_downsample=feature_downsample, sequences=sequences,
+                         frame_stride=frame_stride, dynamic_dilation_m=dynamic_dilation_m)  # fmt: skip
         rng = np.random.default_rng(seed)
         self.class_embedding = rng.standard_normal((_NUM_TERRAIN, teacher_channels)).astype(np.float32)
         self._gt: dict[str, object] = {}
@@ -201,9 +240,10 @@ class GroundTruthLabels(_Base):
         dyn_map = np.zeros(grid.shape, np.int64)
         rc, inside = grid.world_to_index(pts[dyn, :2])
         dyn_map[rc[inside, 0], rc[inside, 1]] = 1
+        dyn_bev = dilate_dynamic(torch.from_numpy(dyn_map), grid.resolution_m, self.dynamic_dilation_m)
         movers = _feature_sample(np.isin(terr, dyn_ids), self.down, self.h, self.w)
         s = EncoderSample(sequence, frame, rgb, depth, p2p, torch.from_numpy(dense), teacher, torch.from_numpy(inst),
-                          torch.from_numpy(dyn_map), torch.from_numpy(elev), self.fov, torch.from_numpy(movers))  # fmt: skip
+                          dyn_bev, torch.from_numpy(elev), self.fov, torch.from_numpy(movers))  # fmt: skip
         self._cache[key] = s
         return s
 
@@ -212,8 +252,10 @@ class LabelSetLabels(_Base):
     """Targets from a label set written by :func:`creste_lab.labels.writer.write_labels` (keyframes only)."""
 
     def __init__(self, root: str | Path, labels_root: str | Path, pipeline: PipelineConfig, *, teacher_channels: int,
-                 feature_downsample: int = 4, sequences: list[str] | None = None, cache: bool = True) -> None:  # fmt: skip
-        super().__init__(root, pipeline, teacher_channels=teacher_channels, feature_downsample=feature_downsample, sequences=sequences)
+                 feature_downsample: int = 4, sequences: list[str] | None = None, cache: bool = True,
+                 dynamic_dilation_m: float = DYNAMIC_DILATION_M) -> None:  # fmt: skip
+        super().__init__(root, pipeline, teacher_channels=teacher_channels, feature_downsample=feature_downsample, sequences=sequences,
+                         dynamic_dilation_m=dynamic_dilation_m)  # fmt: skip
         self.labels_root = Path(labels_root)
         self._keys = [(s, f) for (s, f) in self._keys if (self.labels_root / s / "labels" / f"{f}.npz").is_file()]
         self._cache: dict[tuple[str, int], EncoderSample] | None = {} if cache else None
@@ -244,7 +286,7 @@ class LabelSetLabels(_Base):
         teacher = torch.from_numpy(lab["teacher_pca"].astype(np.float32))
         if teacher.shape != (self.K, self.h, self.w):
             raise ValueError(f"{path}: teacher_pca is {tuple(teacher.shape)}, the encoder expects {(self.K, self.h, self.w)}")
-        dyn = torch.from_numpy((lab["dynamic_bev"][1] > 0).astype(np.int64))
+        dyn = dilate_dynamic(torch.from_numpy((lab["dynamic_bev"][1] > 0).astype(np.int64)), self.pipeline.bev.grid.resolution_m, self.dynamic_dilation_m)
         movers = torch.from_numpy(_feature_sample(lab["dynamic_image"] > 0, self.down, self.h, self.w)) if "dynamic_image" in lab else None
         return EncoderSample(sequence, frame, rgb, depth, p2p, torch.from_numpy(dense), teacher, torch.from_numpy(lab["static_bev"].astype(np.int64)),
                              dyn, torch.from_numpy(lab["elevation"].astype(np.float32)), self.fov, movers)  # fmt: skip

@@ -189,3 +189,34 @@ def test_depth_absrel_range_and_dynamic_cell_count(synthetic):
     assert got["depth_absrel"] == pytest.approx(float(((d - far).abs() / far)[near].mean()), rel=1e-5)
     assert sample_metrics(out, s)["depth_absrel"] != pytest.approx(got["depth_absrel"])
     assert got["dynamic_cells"] == float(((s.dynamic_bev > 0) & s.fov_mask).sum())
+
+
+def test_dilate_dynamic_is_metric_and_checks_its_input():
+    from creste_lab.encoder.targets import dilate_dynamic
+
+    d = torch.zeros(9, 9, dtype=torch.long)
+    d[4, 4] = 1
+    assert int(dilate_dynamic(d, 0.1).sum()) == 25  # the reference's 5×5 at 0.1 m
+    assert int(dilate_dynamic(d, 0.2).sum()) == 9  # the same 0.2 m half-width at 0.2 m cells
+    assert dilate_dynamic(d, 0.2, 0.0) is d
+    assert dilate_dynamic(d, 0.1).dtype == torch.long
+    with pytest.raises(ValueError, match="rows, cols"):
+        dilate_dynamic(d[None], 0.1)
+    with pytest.raises(ValueError, match="half_width_m"):
+        dilate_dynamic(d, 0.1, -1.0)
+
+
+def test_ground_truth_dynamic_target_is_the_dilated_lidar_cells():
+    from creste_lab.config import get_preset
+    from creste_lab.data.samples import SAMPLE_SEQUENCE, sample_root
+    from creste_lab.encoder.targets import GroundTruthLabels, dilate_dynamic
+
+    pc = get_preset("lab")
+    raw = GroundTruthLabels(sample_root(), pc, teacher_channels=8, dynamic_dilation_m=0.0)
+    dil = GroundTruthLabels(sample_root(), pc, teacher_channels=8)
+    frames = [k for k in raw.keys() if k[0] == SAMPLE_SEQUENCE]
+    k = max(frames[:40], key=lambda k: int(raw.load(*k).dynamic_bev.sum()))
+    r, d = raw.load(*k).dynamic_bev, dil.load(*k).dynamic_bev
+    assert int(r.sum()) > 0
+    assert torch.equal(d, dilate_dynamic(r, pc.bev.resolution_m))
+    assert bool((d >= r).all()) and int(d.sum()) > int(r.sum())

@@ -218,6 +218,17 @@ def test_label_set_source_reads_the_writer_layout(tmp_path):
     np.savez(tmp_path / "0" / "labels" / "5.npz", **arrays)
     m = src.load("0", 5).dynamic_mask
     assert m.shape == (64, 76) and m.dtype == torch.bool and torch.nonzero(m).tolist() == [[2, 1]]
+    # the dynamic BEV target is the label's class channel, max-pool dilated by 0.2 m (3×3 at lab's 0.2 m)
+    arrays["dynamic_bev"][1, 40, 50] = 1
+    arrays["dynamic_bev"][1, 0, 0] = 2  # a corner cell: the dilation stays inside the grid
+    np.savez(tmp_path / "0" / "labels" / "5.npz", **arrays)
+    d = src.load("0", 5).dynamic_bev
+    want = torch.zeros(R, C, dtype=torch.long)
+    want[39:42, 49:52] = 1
+    want[0:2, 0:2] = 1
+    assert torch.equal(d, want)
+    raw = LabelSetLabels(sample_root(), tmp_path, pc, teacher_channels=8, cache=False, dynamic_dilation_m=0.0).load("0", 5).dynamic_bev
+    assert int(raw.sum()) == 2
     del arrays["teacher_pca"]
     np.savez(tmp_path / "0" / "labels" / "5.npz", **arrays)
     with pytest.raises(MissingLabelError, match="teacher_pca"):
