@@ -40,6 +40,8 @@ def train_encoder(
     lr_gamma: float | None = None,
     dynamic_weighting: str = "frequency",
     mover_depth_weight: float = 1.0,
+    dynamic_class_weights: tuple[float, ...] | None = None,
+    lift_depth: str = "predicted",
     max_steps: int | None = None,
     resume: bool = True,
     export: bool = True,
@@ -69,6 +71,10 @@ def train_encoder(
             labels), ``sqrt_frequency`` (their square root, milder) or ``none``.
         mover_depth_weight: factor on the depth losses of pixels on a mover (``LossWeights.mover_depth``;
             1 = the paper; needs a label set, whose ``dynamic_image`` marks the movers).
+        dynamic_class_weights: explicit dynamic CE class weights, one per class (overrides
+            ``dynamic_weighting``).
+        lift_depth: ``predicted`` (the depth head's, the paper) or ``lidar`` (the LiDAR return where a
+            feature pixel has one, the prediction elsewhere; ``SplatConfig.lift_depth``).
         max_steps: stop each stage after this many steps (smoke runs).
         resume: continue from the newest checkpoint in ``out``.
         export: write the inference model and its input contract to ``out/export``.
@@ -85,10 +91,10 @@ def train_encoder(
     cfg = encoder_config(preset, variant)
     cfg = dataclasses.replace(
         cfg,
-        splat=dataclasses.replace(cfg.splat, mode=splat_mode),
+        splat=dataclasses.replace(cfg.splat, mode=splat_mode, lift_depth=lift_depth),
         bev=dataclasses.replace(cfg.bev, dynamic_loss=dynamic_loss),
         loss=dataclasses.replace(cfg.loss, mover_depth=mover_depth_weight),
-        train=dataclasses.replace(cfg.train, dynamic_weighting=dynamic_weighting, **{k: v for k, v in
+        train=dataclasses.replace(cfg.train, dynamic_weighting=dynamic_weighting, dynamic_class_weights=dynamic_class_weights, **{k: v for k, v in
                                   (("batch_size", batch_size), ("freeze_epochs", freeze_epochs), ("lr_gamma", lr_gamma)) if v is not None}),  # fmt: skip
     )
     out = Path(out)

@@ -50,6 +50,10 @@ class RgbdConfig:
     """The sparse depth channel enters the stem as metres / this (the reference feeds raw mm)."""
 
 
+LIFT_DEPTHS = ("predicted", "lidar")
+"""Valid :attr:`SplatConfig.lift_depth` values."""
+
+
 @dataclass(frozen=True)
 class SplatConfig:
     """Lift-splat ``f_splat``."""
@@ -64,10 +68,17 @@ class SplatConfig:
     """Lowest kept ego z, metres."""
     z_max_m: float = 1.0
     """Kept ego z are below this, metres."""
+    lift_depth: str = "predicted"
+    """Depth the lift places features at: ``"predicted"`` (the depth head's, the paper and the reference) or
+    ``"lidar"`` (the LiDAR input where a feature pixel's 4×4 block has a return — its nearest return —
+    the predicted depth elsewhere; :func:`~creste_lab.encoder.splat.anchor_lift_depth`). Departure when
+    ``"lidar"``; needs a variant with the depth input."""
 
     def __post_init__(self) -> None:
         if self.mode not in ("soft", "distribution"):
             raise ValueError(f"SplatConfig.mode must be 'soft' or 'distribution', got {self.mode!r}")
+        if self.lift_depth not in LIFT_DEPTHS:
+            raise ValueError(f"SplatConfig.lift_depth must be one of {LIFT_DEPTHS}, got {self.lift_depth!r}")
         if not self.z_min_m < self.z_max_m:
             raise ValueError("SplatConfig: need z_min_m < z_max_m")
 
@@ -188,6 +199,8 @@ class EncoderConfig:
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"EncoderConfig.variant must be one of {VARIANTS}, got {self.variant!r}")
+        if self.variant == "rgb" and self.splat.lift_depth == "lidar":
+            raise ValueError("SplatConfig.lift_depth='lidar' needs the depth input, which the 'rgb' variant does not take")
 
     def to_dict(self) -> dict:
         """JSON-serialisable dict."""

@@ -1,7 +1,8 @@
 """The perceptual encoder Θ = f_bev ∘ f_splat ∘ f_rgbd, and the per-calibration geometry it needs.
 
 ``CresteEncoder.forward(rgb, depth_m, p2p)`` runs the named steps: ``f_rgbd`` (features, depth),
-lift (points at the expected depth, height embedding, fusion 1×1 conv to the BEV channels), splat
+lift (points at the expected depth — or, with ``SplatConfig.lift_depth="lidar"``, at the LiDAR return where
+a feature pixel has one — height embedding, fusion 1×1 conv to the BEV channels), splat
 (expected-depth bilinear soft splat, or the depth-distribution lift), ``f_bev`` (three decoders).
 Variants (Table II): ``rgbd``; ``rgb`` (no depth channel); ``frozen_teacher`` (the teacher's PCA features,
 given as ``teacher``, replace ``z_rgbd`` in the lift; depth still comes from the trained depth head).
@@ -19,7 +20,15 @@ from creste_lab.config import PipelineConfig
 from creste_lab.encoder.bev import BevBackbone, BevOutput
 from creste_lab.encoder.config import EncoderConfig
 from creste_lab.encoder.rgbd import InputError, RgbdEncoder, RgbdOutput
-from creste_lab.encoder.splat import DepthLiftPlan, build_depth_lift_plan, depth_lift_splat, expected_points, soft_splat
+from creste_lab.encoder.splat import (
+    DepthLiftPlan,
+    anchor_lift_depth,
+    block_nearest_depth,
+    build_depth_lift_plan,
+    depth_lift_splat,
+    expected_points,
+    soft_splat,
+)
 from creste_lab.geometry import BevGrid, pixel_to_lidar_matrix
 from creste_lab.types import Calibration
 
@@ -90,15 +99,28 @@ class CresteEncoder(nn.Module):
             self._plans[key] = build_depth_lift_plan(p2p, h, w, self.cfg.rgbd.depth_bins, self.grid, (s.z_min_m, s.z_max_m))
         return self._plans[key]
 
-    def splat(self, rgbd: RgbdOutput, img_feats: Tensor, p2p: Tensor) -> tuple[Tensor, Tensor | None]:
-        """Lift and pool into the grid (the configured splat mode)."""
+    def lift_depth(self, rgbd: RgbdOutput, depth_m: Tensor | None) -> tuple[Tensor, Tensor]:
+        """(depth (B, h, w), bin probabilities (B, D, h, w)) the lift uses: the prediction, or with
+        ``SplatConfig.lift_depth == "lidar"`` the LiDAR input where a feature pixel has a return."""
+        if self.cfg.splat.lift_depth == "predicted":
+            return rgbd.depth_m, rgbd.depth_probs
+        if depth_m is None:
+            raise InputError("SplatConfig.lift_depth='lidar' needs the sparse depth input depth_m, got None")
+        B, h, w = rgbd.depth_m.shape
+        near = block_nearest_depth(depth_m.to(rgbd.depth_m.dtype), self.cfg.rgbd.feature_downsample, h, w)
+        return anchor_lift_depth(rgbd.depth_m, rgbd.depth_probs, near, self.cfg.rgbd.depth_bins)
+
+    def splat(self, rgbd: RgbdOutput, img_feats: Tensor, p2p: Tensor, depth_m: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+        """Lift and pool into the grid (the configured splat mode); ``depth_m`` is the (B, 1, H, W) LiDAR
+        input, used when ``SplatConfig.lift_depth == "lidar"``."""
         s = self.cfg.splat
-        pts, fused = self.lift(img_feats, rgbd.depth_m, p2p)
+        depth, probs = self.lift_depth(rgbd, depth_m)
+        pts, fused = self.lift(img_feats, depth, p2p)
         if s.mode == "soft":
             res = soft_splat(pts, fused, self.grid, (s.z_min_m, s.z_max_m))
             return res.features, res.density
         B, _, h, w = img_feats.shape
-        bev = depth_lift_splat(rgbd.depth_probs, fused.reshape(B, -1, h, w), self._plan(p2p, h, w))
+        bev = depth_lift_splat(probs, fused.reshape(B, -1, h, w), self._plan(p2p, h, w))
         return bev.contiguous(), None
 
     def forward(self, rgb: Tensor, depth_m: Tensor | None, p2p: Tensor, teacher: Tensor | None = None) -> EncoderOutput:
@@ -121,5 +143,5 @@ class CresteEncoder(nn.Module):
             if teacher is None or teacher.shape != (rgb.shape[0], self.cfg.rgbd.teacher_channels) + tuple(feats.shape[-2:]):
                 raise InputError(f"the frozen_teacher variant needs teacher features (B, {self.cfg.rgbd.teacher_channels}, h, w), got {None if teacher is None else tuple(teacher.shape)}")
             feats = teacher
-        bev_feats, dens = self.splat(out, feats, p2p.to(feats.dtype))
+        bev_feats, dens = self.splat(out, feats, p2p.to(feats.dtype), depth_m)
         return EncoderOutput(out, bev_feats, dens, self.bev_net(bev_feats))

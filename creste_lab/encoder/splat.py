@@ -36,6 +36,7 @@ reference only has the expected-depth one).
 from __future__ import annotations
 
 import logging
+import math
 import warnings
 from dataclasses import dataclass
 
@@ -57,6 +58,8 @@ __all__ = [
     "depth_lift_splat_index_add",
     "depth_lift_splat_cumsum",
     "expected_points",
+    "block_nearest_depth",
+    "anchor_lift_depth",
     "soft_splat",
     "soft_splat_reference",
     "SoftSplatResult",
@@ -458,6 +461,60 @@ def expected_points(depth_m: Tensor, p2p: Tensor) -> Tensor:
     hom = torch.stack([u * depth_m, v * depth_m, depth_m], -1).reshape(B, H * W, 3)
     p2p = p2p.to(depth_m.dtype)
     return torch.einsum("bij,bnj->bni", p2p[:, :3, :3], hom) + p2p[:, None, :3, 3]
+
+
+def block_nearest_depth(depth_m: Tensor, downsample: int, height: int, width: int) -> Tensor:
+    """Nearest LiDAR return of every feature pixel's ``downsample``² image block (0 = no return).
+
+    Args:
+        depth_m: (B, 1, H, W) sparse depth, metres, 0 = no return.
+        downsample: image pixels per feature pixel along each axis.
+        height: feature rows (feature pixel ``j`` covers image rows ``[j·ds, (j + 1)·ds)``).
+        width: feature columns.
+
+    Returns:
+        (B, height, width) the smallest positive depth in each block, 0 where the block has none.
+
+    Example:
+        >>> d = torch.zeros(1, 1, 4, 4); d[0, 0, 0, 1], d[0, 0, 1, 0], d[0, 0, 3, 3] = 5.0, 3.0, 7.0
+        >>> block_nearest_depth(d, 2, 2, 2)[0].tolist()
+        [[3.0, 0.0], [0.0, 7.0]]
+    """
+    if depth_m.ndim != 4 or depth_m.shape[1] != 1:
+        raise ValueError(f"block_nearest_depth: depth must be (B, 1, H, W), got {tuple(depth_m.shape)}")
+    if depth_m.shape[-2] < height * downsample or depth_m.shape[-1] < width * downsample:
+        raise ValueError(f"block_nearest_depth: a {depth_m.shape[-2]}x{depth_m.shape[-1]} image cannot cover {height}x{width} blocks of {downsample} px")
+    d = depth_m[..., : height * downsample, : width * downsample]
+    far = torch.where(d > 0, d, torch.full_like(d, math.inf))
+    near = -torch.nn.functional.max_pool2d(-far, downsample)
+    return torch.where(torch.isfinite(near), near, torch.zeros_like(near))[:, 0]
+
+
+def anchor_lift_depth(pred_depth_m: Tensor, depth_probs: Tensor, lidar_depth_m: Tensor, bins: DepthBins) -> tuple[Tensor, Tensor]:
+    """The ``lift_depth="lidar"`` rule: the lift uses the LiDAR return where a feature pixel has one.
+
+    A pixel is *anchored* when its block's nearest return (:func:`block_nearest_depth`) lies inside the
+    depth bins' range. There the expected-depth lift takes that depth and the depth-distribution lift a
+    one-hot on its bin; elsewhere both keep the prediction. The depth head is still trained on its own
+    losses; through an anchored pixel the lift passes no gradient to it.
+
+    Args:
+        pred_depth_m: (B, h, w) predicted metric depth.
+        depth_probs: (B, D, h, w) predicted bin probabilities.
+        lidar_depth_m: (B, h, w) nearest return per feature pixel, 0 = none.
+        bins: the depth bins.
+
+    Returns:
+        (depth (B, h, w), probabilities (B, D, h, w)) for the lift.
+    """
+    if lidar_depth_m.shape != pred_depth_m.shape:
+        raise ValueError(f"anchor_lift_depth: LiDAR depth {tuple(lidar_depth_m.shape)} does not match the predicted depth {tuple(pred_depth_m.shape)}")
+    b = bins.bin_of(lidar_depth_m)
+    anchored = b >= 0
+    depth = torch.where(anchored, lidar_depth_m.to(pred_depth_m.dtype), pred_depth_m)
+    one_hot = torch.nn.functional.one_hot(b.clamp(min=0), bins.num).permute(0, 3, 1, 2).to(depth_probs.dtype)
+    probs = torch.where(anchored[:, None], one_hot, depth_probs)
+    return depth, probs
 
 
 @dataclass(frozen=True)

@@ -359,7 +359,7 @@ def bev_trunk_features(model: CresteEncoder, source: LabelSource, keys: list[tup
         b = collate(samples)
         out = model.rgbd(b["rgb"], b["depth_m"])
         feats = b["teacher"] if model.cfg.variant == "frozen_teacher" else out.features
-        bev, _ = model.splat(out, feats, b["p2p"].to(feats.dtype))
+        bev, _ = model.splat(out, feats, b["p2p"].to(feats.dtype), b["depth_m"])
         l1, l3 = model.bev_net.trunk(bev)
         for i, smp in enumerate(samples):
             rows.append({"l1": l1[i].clone(), "l3": l3[i].clone(), "dynamic_bev": smp.dynamic_bev.long(), "fov_mask": smp.fov_mask})
