@@ -2,7 +2,7 @@
 
 Run ``python benchmarks/bench_encoder.py [--presets lab paper] [--threads 2]``. For each preset it
 times, on one untrained model in eval mode with batch 1: ``f_rgbd`` (trunk + decoder + heads), the
-lift + splat (soft and depth-distribution), and ``f_bev``, in fp32 and under
+lift + splat (soft and depth-distribution, and the soft splat with ``lift_depth="lidar"``), and ``f_bev``, in fp32 and under
 ``torch.autocast("cpu", dtype=torch.bfloat16)``, plus the whole forward (soft splat), and prints the
 bf16 / fp32 speed-up of each stage and each stage's share of the forward — ratios from one run, which
 survive a shared machine's noise better than the absolute times. These CPUs have AMX (``amx_bf16``);
@@ -40,6 +40,7 @@ def bench(preset: str, repeats: int) -> None:
     torch.manual_seed(0)
     model = CresteEncoder(cfg, pc).eval()
     dist_model = CresteEncoder(dataclasses.replace(cfg, splat=dataclasses.replace(cfg.splat, mode="distribution")), pc).eval()
+    lidar_model = CresteEncoder(dataclasses.replace(cfg, splat=dataclasses.replace(cfg.splat, lift_depth="lidar")), pc).eval()
     H, W = pc.camera.height_px, pc.camera.width_px
     rgb = torch.rand(1, 3, H, W)
     depth = torch.rand(1, 1, H, W) * 10 * (torch.rand(1, 1, H, W) < 0.05)
@@ -53,6 +54,7 @@ def bench(preset: str, repeats: int) -> None:
             "f_rgbd": lambda: model.rgbd(rgb, depth),
             "lift+soft splat": lambda: model.splat(r, r.features, p2p),
             "lift+distribution": lambda: dist_model.splat(r, r.features, p2p),
+            "lift (lidar)+soft": lambda: lidar_model.splat(r, r.features, p2p, depth),
             "f_bev": lambda: model.bev_net(bev_in),
             "forward (soft)": lambda: model(rgb, depth, p2p),
         }
