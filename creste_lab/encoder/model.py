@@ -106,7 +106,7 @@ class CresteEncoder(nn.Module):
             return rgbd.depth_m, rgbd.depth_probs
         if depth_m is None:
             raise InputError("SplatConfig.lift_depth='lidar' needs the sparse depth input depth_m, got None")
-        B, h, w = rgbd.depth_m.shape
+        _, h, w = rgbd.depth_m.shape
         near = block_nearest_depth(depth_m.to(rgbd.depth_m.dtype), self.cfg.rgbd.feature_downsample, h, w)
         return anchor_lift_depth(rgbd.depth_m, rgbd.depth_probs, near, self.cfg.rgbd.depth_bins)
 

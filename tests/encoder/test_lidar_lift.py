@@ -129,3 +129,18 @@ def test_configs_written_before_lift_depth_load_as_predicted():
     d = tiny_encoder_config().to_dict()
     del d["splat"]["lift_depth"]
     assert EncoderConfig.from_dict(d).splat.lift_depth == "predicted"
+
+
+def test_an_exported_lidar_lift_model_reloads_with_its_lift(tmp_path):
+    from creste_lab.encoder.export import export_encoder, load_exported
+
+    from .conftest import tiny_calibration
+
+    torch.manual_seed(0)
+    m = CresteEncoder(_lidar_config(), tiny_pipeline()).eval()
+    export_encoder(m, tiny_pipeline(), tmp_path, tiny_calibration())
+    m2, _ = load_exported(tmp_path)
+    assert m2.cfg.splat.lift_depth == "lidar"
+    b = collate([SyntheticLabels(n=1).load("s", 0)])
+    with torch.no_grad():
+        assert torch.equal(m(b["rgb"], b["depth_m"], b["p2p"]).y_bev, m2(b["rgb"], b["depth_m"], b["p2p"]).y_bev)
