@@ -13,7 +13,9 @@ Two sources implement it:
 - :class:`LabelSetLabels` reads the label sets written by :mod:`creste_lab.labels.writer`
   (``{seq}/labels/{frame}.npz``: dense depth, teacher PCA, static/dynamic BEV, elevation).
 
-Both return :class:`EncoderSample`, so the trainer does not know which one it has.
+Both return :class:`EncoderSample`, so the trainer does not know which one it has. Both dilate the
+dynamic BEV target the same way (:func:`dilate_dynamic`, the reference's loader-time max-pool, 0.2 m
+each way), so training labels and ground truth mean the same thing by "dynamic cell".
 :class:`TeacherFrom` combines two sources (ground-truth geometry + the real teacher target of a label
 set), to evaluate against ground truth where the generated labels are imperfect.
 """
