@@ -15,7 +15,7 @@ from creste_lab.encoder.config import EncoderConfig, encoder_config
 from creste_lab.encoder.evaluate import evaluate_encoder
 from creste_lab.encoder.export import export_encoder
 from creste_lab.encoder.model import CresteEncoder
-from creste_lab.encoder.targets import GroundTruthLabels, LabelSetLabels, TeacherFrom
+from creste_lab.encoder.targets import DYNAMIC_DILATION_M, GroundTruthLabels, LabelSetLabels, TeacherFrom
 from creste_lab.encoder.train import latest_checkpoint, load_checkpoint, train_stage
 
 __all__ = ["train_encoder", "load_run", "evaluate_runs", "format_table", "TABLE_METRICS"]
@@ -158,6 +158,7 @@ def evaluate_runs(
     preset: str = "lab",
     against: str = "ground_truth",
     sequences: list[str] | None = None,
+    dynamic_dilation_m: float = DYNAMIC_DILATION_M,
 ) -> dict[str, dict[str, float]]:
     """Evaluate several runs on a held-out dataset; return ``{name: metrics}``.
 
@@ -170,6 +171,8 @@ def evaluate_runs(
         against: ``"ground_truth"`` (the embedded world's depth, instances, dynamic cells and elevation,
             with the label set's teacher target) or ``"labels"`` (everything from the label set).
         sequences: restrict to these sequences.
+        dynamic_dilation_m: dilation of the dynamic target, metres each way (the reference's, by default;
+            0 = the bare LiDAR cells of the movers).
     """
     if against not in ("ground_truth", "labels"):
         raise ValueError(f"evaluate_runs: against must be 'ground_truth' or 'labels', got {against!r}")
@@ -180,8 +183,9 @@ def evaluate_runs(
         model = load_run(run, preset=preset)
         K = model.cfg.rgbd.teacher_channels
         if K not in sources:
-            ls = LabelSetLabels(data, labels, pipeline, teacher_channels=K, sequences=sequences)
-            sources[K] = ls if against == "labels" else TeacherFrom(GroundTruthLabels(data, pipeline, teacher_channels=K, sequences=sequences), ls)
+            ls = LabelSetLabels(data, labels, pipeline, teacher_channels=K, sequences=sequences, dynamic_dilation_m=dynamic_dilation_m)
+            gt = GroundTruthLabels(data, pipeline, teacher_channels=K, sequences=sequences, dynamic_dilation_m=dynamic_dilation_m)
+            sources[K] = ls if against == "labels" else TeacherFrom(gt, ls)
         results[name] = evaluate_encoder(model, sources[K])
         log.info("%s: %s", name, results[name])
     return results

@@ -220,3 +220,24 @@ def test_ground_truth_dynamic_target_is_the_dilated_lidar_cells():
     assert int(r.sum()) > 0
     assert torch.equal(d, dilate_dynamic(r, pc.bev.resolution_m))
     assert bool((d >= r).all()) and int(d.sum()) > int(r.sum())
+
+
+def test_evaluate_runs_scores_against_the_dilated_or_the_bare_dynamic_target(tmp_path):
+    from creste_lab.config import get_preset
+    from creste_lab.data.samples import SAMPLE_SEQUENCE, sample_root
+    from creste_lab.encoder.commands import evaluate_runs
+
+    pc = get_preset("lab")
+    R, C = pc.bev.grid.shape
+    fov = pc.bev.grid.fov_mask(pc.bev.fov_deg, pc.bev.fov_near_m, pc.bev.fov_far_m)
+    assert fov[39:42, 63:66].all()
+    dyn = np.zeros((3, R, C), np.uint16)
+    dyn[1, 40, 64] = 1  # one mover cell, 4.8 m ahead
+    (tmp_path / SAMPLE_SEQUENCE / "labels").mkdir(parents=True)
+    np.savez(tmp_path / SAMPLE_SEQUENCE / "labels" / "5.npz", depth_sparse_mm=np.zeros((256, 306), np.uint16),
+             depth_dense_mm=np.full((256, 306), 5000, np.uint16), teacher_pca=np.ones((64, 64, 76), np.float16),
+             static_bev=np.ones((R, C), np.uint16), dynamic_bev=dyn, elevation=np.zeros((2, R, C), np.float32))  # fmt: skip
+    res = {d: evaluate_runs({"untrained": None}, sample_root(), tmp_path, against="labels", dynamic_dilation_m=d)["untrained"] for d in (0.0, 0.2)}
+    assert (res[0.0]["dynamic_cells"], res[0.2]["dynamic_cells"]) == (1.0, 9.0)  # the bare cell; its 3×3 at 0.2 m cells
+    assert res[0.0]["samples"] == res[0.2]["samples"] == 1
+    assert res[0.2]["depth_absrel"] == res[0.0]["depth_absrel"]  # only the dynamic target changes
