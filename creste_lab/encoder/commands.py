@@ -184,8 +184,10 @@ def evaluate_runs(
         K = model.cfg.rgbd.teacher_channels
         if K not in sources:
             ls = LabelSetLabels(data, labels, pipeline, teacher_channels=K, sequences=sequences, dynamic_dilation_m=dynamic_dilation_m)
-            gt = GroundTruthLabels(data, pipeline, teacher_channels=K, sequences=sequences, dynamic_dilation_m=dynamic_dilation_m)
-            sources[K] = ls if against == "labels" else TeacherFrom(gt, ls)
+            if against == "labels":
+                sources[K] = ls
+            else:
+                sources[K] = TeacherFrom(GroundTruthLabels(data, pipeline, teacher_channels=K, sequences=sequences, dynamic_dilation_m=dynamic_dilation_m), ls)
         results[name] = evaluate_encoder(model, sources[K])
         log.info("%s: %s", name, results[name])
     return results
