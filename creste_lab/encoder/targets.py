@@ -176,6 +176,10 @@ class _Base:
         p2p = torch.from_numpy(feature_p2p(frame.calib, self.down)).float()
         return rgb, depth, p2p
 
+    def _dynamic_target(self, dynamic: np.ndarray) -> Tensor:
+        """The (rows, cols) int64 dynamic cells of a source, dilated as every source's are (:func:`dilate_dynamic`)."""
+        return dilate_dynamic(torch.from_numpy(dynamic), self.pipeline.bev.grid.resolution_m, self.dynamic_dilation_m)
+
 
 ELEVATION_TOP_M = 2.0
 """Cap of the true elevation's top channel, metres above the LiDAR (the labels keep points with z < 2 m:
@@ -242,7 +246,7 @@ class GroundTruthLabels(_Base):
         dyn_map = np.zeros(grid.shape, np.int64)
         rc, inside = grid.world_to_index(pts[dyn, :2])
         dyn_map[rc[inside, 0], rc[inside, 1]] = 1
-        dyn_bev = dilate_dynamic(torch.from_numpy(dyn_map), grid.resolution_m, self.dynamic_dilation_m)
+        dyn_bev = self._dynamic_target(dyn_map)
         movers = _feature_sample(np.isin(terr, dyn_ids), self.down, self.h, self.w)
         s = EncoderSample(sequence, frame, rgb, depth, p2p, torch.from_numpy(dense), teacher, torch.from_numpy(inst),
                           dyn_bev, torch.from_numpy(elev), self.fov, torch.from_numpy(movers))  # fmt: skip
@@ -288,7 +292,7 @@ class LabelSetLabels(_Base):
         teacher = torch.from_numpy(lab["teacher_pca"].astype(np.float32))
         if teacher.shape != (self.K, self.h, self.w):
             raise ValueError(f"{path}: teacher_pca is {tuple(teacher.shape)}, the encoder expects {(self.K, self.h, self.w)}")
-        dyn = dilate_dynamic(torch.from_numpy((lab["dynamic_bev"][1] > 0).astype(np.int64)), self.pipeline.bev.grid.resolution_m, self.dynamic_dilation_m)
+        dyn = self._dynamic_target((lab["dynamic_bev"][1] > 0).astype(np.int64))
         movers = torch.from_numpy(_feature_sample(lab["dynamic_image"] > 0, self.down, self.h, self.w)) if "dynamic_image" in lab else None
         return EncoderSample(sequence, frame, rgb, depth, p2p, torch.from_numpy(dense), teacher, torch.from_numpy(lab["static_bev"].astype(np.int64)),
                              dyn, torch.from_numpy(lab["elevation"].astype(np.float32)), self.fov, movers)  # fmt: skip
