@@ -592,13 +592,23 @@ def route_local(
     return _route_snapped(graph, *pts)
 
 
+def _snap_node(snap: EdgeSnap, tol_m: float = 1e-6) -> int | None:
+    """OSM id of the edge end a snapped point sits on (within ``tol_m``), or ``None`` inside the edge."""
+    if snap.t * snap.edge_length_m <= tol_m:
+        return snap.u
+    if (1.0 - snap.t) * snap.edge_length_m <= tol_m:
+        return snap.v
+    return None
+
+
 def _route_snapped(graph: WalkGraph, s: EdgeSnap, g: EdgeSnap) -> Route:
     path, cost = _astar(graph, s, g)
     G = graph.graph
     ids: list[int | None] = []
     xys: list[tuple[float, float]] = []
     for n in path:
-        ids.append(None if n in (_START, _GOAL) else int(n))
+        # A virtual end on an OSM node is that node (A* may step from it straight to the edge's far end).
+        ids.append(_snap_node(s) if n == _START else _snap_node(g) if n == _GOAL else int(n))
         xys.append(s.xy_m if n == _START else g.xy_m if n == _GOAL else G.nodes[n]["xy_m"])
     # Way ids of the traversed stretches (a zero-length stretch to a snapped end traverses nothing).
     way_ids: list[int] = []
@@ -613,11 +623,11 @@ def _route_snapped(graph: WalkGraph, s: EdgeSnap, g: EdgeSnap) -> Route:
             ws = G.edges[a, b]["way_ids"]
         if ws[0] not in way_ids:
             way_ids.append(ws[0])
-    # A snapped end that coincides with its neighbouring node is that node.
+    # A snapped end that coincides with its neighbouring node is that node (keep the id that is not None).
     if len(xys) > 1 and math.dist(xys[0], xys[1]) < 1e-6:
-        ids, xys = ids[1:], xys[1:]
+        ids, xys = [ids[1] if ids[1] is not None else ids[0], *ids[2:]], xys[1:]
     if len(xys) > 1 and math.dist(xys[-1], xys[-2]) < 1e-6:
-        ids, xys = ids[:-1], xys[:-1]
+        ids, xys = [*ids[:-2], ids[-2] if ids[-2] is not None else ids[-1]], xys[:-1]
     xy = np.asarray(xys, np.float64).reshape(-1, 2)
     lon, lat = graph.geo.to_wgs84(xy[:, 0], xy[:, 1])
     for k, n in enumerate(ids):  # exact OSM coordinates where a vertex is an OSM node

@@ -179,6 +179,17 @@ class TestRoute:
         assert r.length_m == pytest.approx(0.3 * np.linalg.norm(pv - pu), abs=1e-6)
         assert r.node_ids == (None, None)
 
+    @pytest.mark.parametrize(("start", "goal", "expected"), [(1, 3, (1, 2, 3)), (3, 1, (3, 2, 1)), (1, 2, (1, 2)), (2, 3, (2, 3))])
+    def test_known_values_ends_on_nodes_of_the_end_edges(self, start, goal, expected):
+        # A 3-node line A-B-C: an end on a node of the route's first or last edge keeps that node's id.
+        lonlat = np.array([[24.94, 60.17], [24.941, 60.17], [24.942, 60.17]])
+        w = OsmWay(1, np.array([1, 2, 3]), lonlat, {"highway": "footway"})
+        g = build_walk_graph(OsmExtract("synthetic", (), (w,), (24.94, 60.17, 24.942, 60.17)))
+        r = route_local(g, g.xy_of(start), g.xy_of(goal))
+        assert r.node_ids == expected
+        np.testing.assert_allclose(r.xy_m, np.stack([g.xy_of(n) for n in expected]), atol=1e-6)
+        assert route(g, tuple(lonlat[start - 1]), tuple(lonlat[goal - 1])).node_ids == expected
+
     def test_polyline_is_consistent(self, wg, osm):
         r = route(wg, A_LONLAT, B_LONLAT)
         assert r.length_m == pytest.approx(_cum(r.xy_m)[-1], abs=1e-6)
