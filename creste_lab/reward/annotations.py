@@ -22,14 +22,19 @@ This replaces the reference app's pickles (``{seq}/{frame}.pkl``, reference §5.
 schema tag and version, keys by (sequence, frame) rather than list position, the expert protected
 from being marked bad. Writes go through :func:`creste_lab.data.atomic.atomic_save_json`, so a file is
 either its old or its complete new version; readers skip the hidden temporary files of killed writers.
+Writers of a sequence hold an exclusive ``flock`` on its folder (no lock file is left in the store), so
+a read-modify-write (:meth:`AnnotationStore.update`) by two processes loses nothing.
 A person's labels (the next issue's UI) land in the same store with ``annotator = "human:…"``.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
+import os
 import re
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -48,7 +53,8 @@ GOOD = 0
 BAD = 1
 """Label of a counterfactual the operator rejects (the reference's rank > 0)."""
 
-_NAME_RE = re.compile(r"^[A-Za-z0-9_.\-]+$")
+_NAME_RE = re.compile(r"^(?!\.+$)[A-Za-z0-9_.\-]+$")
+"""A sequence key: letters, digits, ``_ . -``, but not only dots (``.`` and ``..`` would leave the store)."""
 
 
 @dataclass(frozen=True)
@@ -74,7 +80,7 @@ class Annotation:
 
     def __post_init__(self) -> None:
         if not isinstance(self.sequence, str) or not _NAME_RE.match(self.sequence):
-            raise ValueError(f"Annotation.sequence must be a non-empty name of [A-Za-z0-9_.-], got {self.sequence!r}")
+            raise ValueError(f"Annotation.sequence must be a non-empty name of [A-Za-z0-9_.-], not only dots, got {self.sequence!r}")
         if not isinstance(self.frame, (int, np.integer)) or self.frame < 0:
             raise ValueError(f"Annotation.frame must be an integer >= 0, got {self.frame!r}")
         trajs = tuple(np.asarray(t, dtype=np.float64) for t in self.trajectories)
@@ -164,13 +170,40 @@ class AnnotationStore:
 
     def path(self, sequence: str, frame: int) -> Path:
         """File of one key: ``root/sequence/{frame:06d}.json``."""
-        if not _NAME_RE.match(sequence) or frame < 0:
-            raise ValueError(f"AnnotationStore: invalid key ({sequence!r}, {frame})")
+        if not isinstance(sequence, str) or not _NAME_RE.match(sequence) or frame < 0:
+            raise ValueError(f"AnnotationStore: invalid key ({sequence!r}, {frame}): the sequence must be a name of "
+                             "[A-Za-z0-9_.-] that is not only dots")  # fmt: skip
         return self.root / sequence / f"{int(frame):06d}.json"
 
+    @contextlib.contextmanager
+    def locked(self, sequence: str, frame: int) -> Iterator[Path]:
+        """Hold the exclusive lock of a key's sequence folder (blocking until other writers release it); yields the key's file."""
+        p = self.path(sequence, frame)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(p.parent, os.O_RDONLY)  # the folder itself is the lock: atomic renames replace files, not it
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            yield p
+        finally:
+            os.close(fd)  # releases the lock
+
     def save(self, ann: Annotation) -> Path:
-        """Write (or replace) an annotation atomically."""
-        return atomic_save_json(self.path(*ann.key), ann.to_json())
+        """Write (or replace) an annotation atomically, under its key's lock."""
+        with self.locked(*ann.key) as p:
+            return atomic_save_json(p, ann.to_json())
+
+    def update(self, sequence: str, frame: int, change: Callable[[Annotation | None], Annotation]) -> Annotation:
+        """Read-modify-write one key under its lock: save ``change(old)`` (``old`` is None without one); return it.
+
+        Raises:
+            ValueError: ``change`` returned an annotation of another key, or the stored file is corrupt.
+        """
+        with self.locked(sequence, frame) as p:
+            new = change(self.load(sequence, frame) if p.is_file() else None)
+            if new.key != (sequence, int(frame)):
+                raise ValueError(f"AnnotationStore.update: got an annotation of {new.key} for {(sequence, int(frame))}")
+            atomic_save_json(p, new.to_json())
+            return new
 
     def load(self, sequence: str, frame: int) -> Annotation:
         """Read one annotation.

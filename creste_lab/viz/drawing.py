@@ -123,7 +123,8 @@ def append_trajectory(store, sequence: str, frame: int, expert_xy_ego: np.ndarra
     """Add one labelled trajectory to the annotation of (sequence, frame); return the saved annotation.
 
     An existing annotation keeps its trajectories, labels and method (its expert stays index 0); a new one is
-    created with the expert first. The write is atomic (see :mod:`creste_lab.reward.annotations`).
+    created with the expert first. The read-modify-write holds the key's lock and the write is atomic
+    (:meth:`~creste_lab.reward.annotations.AnnotationStore.update`), so concurrent appends are all kept.
     """
     from creste_lab.reward.annotations import BAD, GOOD, Annotation
 
@@ -132,16 +133,16 @@ def append_trajectory(store, sequence: str, frame: int, expert_xy_ego: np.ndarra
         raise DrawingError(f"a counterfactual needs (M >= 2, 2) points, got {traj.shape}")
     who = annotator if annotator.startswith("human") else f"human:{annotator}"
     label = BAD if bad else GOOD
-    if (sequence, frame) in store:
-        old = store.load(sequence, frame)
+
+    def add(old: Annotation | None) -> Annotation:
+        if old is None:
+            return Annotation(sequence, frame, (np.asarray(expert_xy_ego, dtype=np.float64), traj), np.array([GOOD, label], np.int8),
+                              annotator=who, method=method, pose_xyyaw=pose_xyyaw)  # fmt: skip
         reasons = (*old.reasons, (reason,) if reason else ()) if old.reasons else ()
-        ann = Annotation(sequence, frame, (*old.trajectories, traj), np.r_[old.labels, label].astype(np.int8),
-                         annotator=who, method=old.method, pose_xyyaw=old.pose_xyyaw, reasons=reasons)  # fmt: skip
-    else:
-        ann = Annotation(sequence, frame, (np.asarray(expert_xy_ego, dtype=np.float64), traj), np.array([GOOD, label], np.int8),
-                         annotator=who, method=method, pose_xyyaw=pose_xyyaw)  # fmt: skip
-    store.save(ann)
-    return ann
+        return Annotation(sequence, frame, (*old.trajectories, traj), np.r_[old.labels, label].astype(np.int8),
+                          annotator=who, method=old.method, pose_xyyaw=old.pose_xyyaw, reasons=reasons)  # fmt: skip
+
+    return store.update(sequence, frame, add)
 
 
 def save_drawn_counterfactual(store, sequence: str, frame: int, expert_xy_ego: np.ndarray, drawn_xy_ego: np.ndarray, *,
