@@ -100,7 +100,8 @@ _INTRINSICS_KEYS = (
 )
 _POSE_COLUMNS = "ts x y z qw qx qy qz"
 _GPS_COLUMNS = "ts lat lon alt sigma"
-_MAX_SCAN_COLUMNS = 16
+_INFERRED_SCAN_COLUMNS = (4, 5)
+"""Column counts :func:`read_scan` infers from a file's size (CODa's 5, the rest of the reference's 4)."""
 
 
 class CodaFormatError(ValueError):
@@ -219,11 +220,16 @@ def _scan_columns(path: Path, nbytes: int, points_per_sweep: int | None, columns
         if points_per_sweep < 1:
             raise ValueError(f"points_per_sweep must be >= 1, got {points_per_sweep}")
         per_column = 4 * points_per_sweep
-        if nbytes % per_column == 0 and 4 <= nbytes // per_column <= _MAX_SCAN_COLUMNS:
+        if nbytes % per_column == 0 and nbytes // per_column in _INFERRED_SCAN_COLUMNS:
             return nbytes // per_column
+        hint = "truncated?"
+        if nbytes in (points_per_sweep * 32, points_per_sweep * 40):
+            hint = f"float64 x, y, z, intensity{'' if nbytes == points_per_sweep * 32 else ', ring'}? store float32"
+        elif nbytes % per_column == 0:
+            hint = f"{nbytes // per_column} float32 columns? pass columns= (CodaDataset(scan_columns=...))"
         raise CodaFormatError(
             f"{path}: {nbytes} bytes, expected {points_per_sweep} points × 4 or 5 float32 columns "
-            f"= {points_per_sweep * 16} or {points_per_sweep * 20} bytes (truncated?)"
+            f"= {points_per_sweep * 16} or {points_per_sweep * 20} bytes ({hint})"
         )
     if nbytes % 16:
         raise CodaFormatError(
@@ -268,7 +274,7 @@ def read_scan(
     Args:
         path: the ``.bin`` file.
         points_per_sweep: slots per sweep, if known: the size must be exactly that many rows and
-            the column count is inferred from it (4, 5, …).
+            the column count is inferred from it (4 or 5).
         columns: float32 values per row, if known; otherwise inferred (or 4 when the point count
             is unknown, too).
         raw: return every slot and column instead of the valid returns.
@@ -456,9 +462,23 @@ def read_poses(path: str | os.PathLike[str]) -> Trajectory:
 
 
 def read_timestamps(path: str | os.PathLike[str]) -> np.ndarray:
-    """Read ``timestamps/{seq}.txt``: (T,) float64 seconds, row i = frame i."""
+    """Read ``timestamps/{seq}.txt``: (T,) float64 seconds, row i = frame i.
+
+    Raises:
+        FileNotFoundError: the file is missing.
+        CodaFormatError: a row that is not one number, NaN or inf, or a time not after the previous
+            row's (file and line number).
+    """
     p = Path(path)
-    return _read_table(p, 1, "timestamp file", "ts")[:, 0].copy()
+    ts = _read_table(p, 1, "timestamp file", "ts")[:, 0].copy()
+    bad = ~np.isfinite(ts)
+    if bad.any():
+        raise CodaFormatError(f"{p}, line {int(np.flatnonzero(bad)[0]) + 1}: NaN or inf")
+    back = np.flatnonzero(np.diff(ts) <= 0)
+    if back.size:
+        i = int(back[0]) + 1
+        raise CodaFormatError(f"{p}, line {i + 1}: time {ts[i]!r} s is not after line {i}'s {ts[i - 1]!r} s (frames in time order)")
+    return ts
 
 
 def read_gps(path: str | os.PathLike[str]) -> tuple[np.ndarray, list[GpsFix]]:
@@ -847,7 +867,10 @@ class CodaDataset:
         import cv2  # local: only images need OpenCV
 
         path = self._paths(seq, frame)[0]
-        img = cv2.imdecode(np.fromfile(path, dtype=np.uint8), cv2.IMREAD_COLOR)
+        buf = np.fromfile(path, dtype=np.uint8)
+        if buf.size == 0:  # OpenCV asserts on an empty buffer instead of returning None
+            raise CodaFormatError(f"{path}: the image file is empty (0 bytes)")
+        img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
         if img is None:
             raise CodaFormatError(f"{path}: OpenCV could not decode the image")
         return np.ascontiguousarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
