@@ -55,6 +55,7 @@ def _score(reward: torch.Tensor, held, cfg, anns) -> dict:
     ev = evaluate_reward(reward, held, cfg.irl, cached_world, annotations=anns)
     return {"within": rk.within_frame, "pooled": rk.pooled, "pairs": rk.per_pair, "group_cost": rk.group_mean_cost,
             "cf_acc": ev.cf_ranking_accuracy, "cf_surface": ev.cf_surface_accuracy, "cf_surface_pairs": ev.cf_surface_pairs,
+            "cf_between": ev.cf_between_accuracy, "cf_between_pairs": ev.cf_between_pairs,
             "match": ev.expert_match_rate, "regret": ev.mean_regret, "lethal": ev.lethal_rate}  # fmt: skip
 
 
@@ -130,7 +131,7 @@ def main() -> None:
         print(f"seed {seed}: {len(train)} windows, {minutes:.1f} min; phase1 {results['phase1'][-1]['within']:.3f} "
               f"phase3 {results['phase3'][-1]['within']:.3f} (within-frame ranking)", flush=True)
         args.out.write_text(json.dumps(results, indent=1, default=float))
-    cols = ("within", "pooled", "cf_acc", "cf_surface", "match", "regret")
+    cols = ("within", "pooled", "cf_acc", "cf_surface", "cf_between", "match", "regret")
     print("\n| reward | " + " | ".join(cols) + " |\n|---|" + "---|" * len(cols))
     for name, runs in results.items():
         cells = []

@@ -10,6 +10,8 @@
   expert path *scores* strictly above the candidate. A path's score is minus its integral of the
   runtime costmap ``minmax(−r)`` (reference §7: the deployed cost is min-max normalised negative
   reward), so longer paths and low-reward cells both cost.
+- **Between-candidate accuracy**: over pairs of two candidates of one window whose hidden cost per metre
+  differs by more than 10 %, the fraction the learned mean cost per metre orders alike (the expert apart).
 - **True-cost regret**: ``path_true_cost(planned) − path_true_cost(expert)`` in the world's hidden
   cost units (cost/m × m); planned paths touching a lethal cell have infinite cost and are counted
   in ``lethal_rate`` instead of the regret mean. The planned path is a staircase of 0.2 m cells, so a
@@ -78,6 +80,13 @@ class RewardReport:
     """Pairs whose bad candidate costs more per metre of hidden cost than the expert (> 10 %, or lethal)."""
     cf_surface_accuracy: float = math.nan
     """Over those, the fraction whose expert has the lower mean learned cost per metre (ties: 1/2)."""
+    cf_between_pairs: int = 0
+    """Pairs of two candidates of one window (the expert left out) whose hidden cost per metre differs by > 10 %
+    (one of them lethal included, both lethal excluded)."""
+    cf_between_accuracy: float = math.nan
+    """Over those, the fraction where the candidate of lower hidden cost per metre also has the lower mean learned
+    cost per metre (ties: 1/2): how the reward orders two departures from the expert (a grass cut against a road
+    detour), which demonstrations alone do not teach."""
 
     def to_dict(self) -> dict:
         """Plain dict."""
@@ -168,6 +177,26 @@ def _true_cost_per_m(world, pose_xyyaw: np.ndarray, xy_ego: np.ndarray) -> float
     xy = ego_to_world(pose_xyyaw, xy_ego)
     length = float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()) if len(xy) > 1 else 0.0
     return _mean(path_true_cost(world, xy), length)
+
+
+def _between_pairs(cost: np.ndarray, ann: Annotation, demos: DemoSet, k: int,
+                   world_of: Callable[[str], object]) -> tuple[int, float]:  # fmt: skip
+    """(pairs, correct) of :attr:`RewardReport.cf_between_accuracy` for window ``k``."""
+    w = demos.windows[k]
+    world = world_of(w.area)
+    cands = ann.trajectories[1:]
+    true = [_true_cost_per_m(world, w.pose_xyyaw, t) for t in cands]
+    learned = [_mean(*_path_cost_integral(cost, t, demos.grid)) for t in cands]
+    pairs, correct = 0, 0.0
+    for i in range(len(cands)):
+        for j in range(i + 1, len(cands)):
+            lo, hi = (i, j) if true[i] <= true[j] else (j, i)
+            if math.isinf(true[lo]) or not true[hi] > 1.1 * true[lo]:
+                continue
+            pairs += 1
+            d = learned[hi] - learned[lo]
+            correct += 1.0 if d > 1e-9 else 0.5 if abs(d) <= 1e-9 else 0.0
+    return pairs, correct
 
 
 def rollout_deviation(reward: Tensor, demos: DemoSet, cfg: IrlConfig) -> np.ndarray:
@@ -347,14 +376,19 @@ def evaluate_reward(
             continue
         regrets.append(c_plan - c_exp)
         rel.append((c_plan - c_exp) / max(c_exp, 1e-9))
-    pairs = correct = surf_pairs = 0
-    surf_correct = 0.0
+    pairs = correct = surf_pairs = between_pairs = 0
+    surf_correct = between_correct = 0.0
     if annotations is not None:
         fov = demos.spec.fov_mask()
         for k, ann in enumerate(annotations):
-            if ann is None or not ann.bad:
+            if ann is None:
                 continue
             cost = _minmax_cost(reward[k], fov)  # one costmap per window, each path integrated once
+            p, q = _between_pairs(cost, ann, demos, k, world_of)
+            between_pairs += p
+            between_correct += q
+            if not ann.bad:
+                continue
             int_exp, len_exp = _path_cost_integral(cost, ann.expert, demos.grid)
             mean_exp = _mean(int_exp, len_exp)
             w = demos.windows[k]
@@ -378,4 +412,6 @@ def evaluate_reward(
         relative_regret=float(np.mean(rel)) if rel else math.nan, lethal_rate=lethal / n,
         cf_pairs=pairs, cf_ranking_accuracy=correct / pairs if pairs else math.nan,
         cf_surface_pairs=surf_pairs, cf_surface_accuracy=surf_correct / surf_pairs if surf_pairs else math.nan,
+        cf_between_pairs=between_pairs,
+        cf_between_accuracy=between_correct / between_pairs if between_pairs else math.nan,
     )  # fmt: skip

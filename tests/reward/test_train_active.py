@@ -119,6 +119,9 @@ class TestEvaluate:
         assert flat.cf_surface_accuracy == 0.5  # a constant reward ties every pair
         inverted = evaluate_reward(-oracle, street_demos, cfg, lambda a: street_crop, annotations=anns)
         assert inverted.cf_surface_accuracy == 0.0
+        # between candidates: grass < road, zigzag (sidewalk) < grass, zigzag < road in every window
+        assert rep.cf_between_pairs == 3 * len(anns) and rep.cf_between_accuracy == 1.0
+        assert flat.cf_between_accuracy == 0.5 and inverted.cf_between_accuracy == 0.0
 
 
 class TestActive:
