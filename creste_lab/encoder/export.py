@@ -13,6 +13,8 @@ import dataclasses
 import json
 from pathlib import Path
 
+import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save
 
 from creste_lab.config import PipelineConfig
@@ -21,7 +23,7 @@ from creste_lab.encoder.config import EncoderConfig
 from creste_lab.encoder.model import CresteEncoder, feature_p2p
 from creste_lab.types import Calibration
 
-__all__ = ["export_encoder", "load_exported", "input_contract", "EXPORT_VERSION"]
+__all__ = ["export_encoder", "load_exported", "load_safetensors", "input_contract", "EXPORT_VERSION"]
 
 EXPORT_VERSION = 1
 """Bumped when the artefact layout changes."""
@@ -60,17 +62,55 @@ def export_encoder(model: CresteEncoder, pipeline: PipelineConfig, out_dir: str 
     return out
 
 
+def load_safetensors(path: str | Path) -> dict[str, torch.Tensor]:
+    """The tensors of a ``.safetensors`` file (on the CPU).
+
+    Raises:
+        FileNotFoundError: the file is missing.
+        ValueError: the file is not a readable safetensors file (truncated, empty, another format), naming it.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"safetensors file not found: {p}")
+    try:
+        return load_file(p)
+    except (SafetensorError, OSError) as e:
+        raise ValueError(f"{p}: not a readable safetensors file ({e}); truncated or overwritten? write it again") from e
+
+
 def load_exported(path: str | Path) -> tuple[CresteEncoder, dict]:
-    """Rebuild an exported model in eval mode; returns it and the contract."""
+    """Rebuild an exported model in eval mode; returns it and the contract.
+
+    Raises:
+        FileNotFoundError: ``contract.json`` or ``model.safetensors`` is missing.
+        ValueError: either file is unreadable or does not fit the other (the message names the file).
+    """
     path = Path(path)
-    rec = json.loads((path / "contract.json").read_text())
-    if rec.get("export_version") != EXPORT_VERSION:
-        raise ValueError(f"{path}: export version {rec.get('export_version')} != {EXPORT_VERSION}")
-    cfg = EncoderConfig.from_dict(rec["encoder_config"])
-    cfg = dataclasses.replace(cfg, rgbd=dataclasses.replace(cfg.rgbd, pretrained=False, trunk_weights=None))
-    model = CresteEncoder(cfg, PipelineConfig.from_dict(rec["pipeline"]))
+    cpath, wpath = path / "contract.json", path / "model.safetensors"
+    if not cpath.is_file():
+        raise FileNotFoundError(f"encoder export: {cpath} not found (is {path} an export folder?)")
+    try:
+        rec = json.loads(cpath.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{cpath}: not valid JSON ({e})") from e
+    if not isinstance(rec, dict) or rec.get("export_version") != EXPORT_VERSION:
+        raise ValueError(f"{cpath}: export version {rec.get('export_version') if isinstance(rec, dict) else None} != {EXPORT_VERSION}")
+    missing = [k for k in ("encoder_config", "pipeline", "contract") if k not in rec]
+    if "contract" in rec:
+        missing += [f"contract.{k}" for k in ("image", "p2p", "outputs") if k not in rec["contract"]]
+    if missing:
+        raise ValueError(f"{cpath}: missing {missing} (written by export_encoder)")
+    try:
+        cfg = EncoderConfig.from_dict(rec["encoder_config"])
+        cfg = dataclasses.replace(cfg, rgbd=dataclasses.replace(cfg.rgbd, pretrained=False, trunk_weights=None))
+        model = CresteEncoder(cfg, PipelineConfig.from_dict(rec["pipeline"]))
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{cpath}: invalid encoder_config / pipeline ({type(e).__name__}: {e})") from e
     model.rgbd.semantic_head = None  # inference only
-    model.load_state_dict(load_file(path / "model.safetensors"))
+    try:
+        model.load_state_dict(load_safetensors(wpath))
+    except RuntimeError as e:  # missing/unexpected keys, shape mismatches
+        raise ValueError(f"{wpath}: does not fit the encoder described by {cpath} ({e})") from e
     model.eval()
     return model, rec["contract"]
 

@@ -28,10 +28,10 @@ from pathlib import Path
 
 import torch
 import torch.distributed as dist
-from safetensors.torch import load_file
 from tqdm.auto import tqdm
 
 from creste_lab.data.atomic import atomic_write_bytes, atomic_write_text
+from creste_lab.encoder.export import load_safetensors
 from creste_lab.encoder.losses import depth_ce_loss, depth_l1_loss, distill_loss, dynamic_ce_loss, dynamic_class_weights, elevation_loss, supcon_loss
 from creste_lab.encoder.model import CresteEncoder
 from creste_lab.encoder.targets import LabelSource, collate
@@ -183,9 +183,9 @@ def load_checkpoint(path: str | Path, model: CresteEncoder, opt: torch.optim.Opt
     """Load a checkpoint written by :func:`save_checkpoint` into ``model`` (and ``opt``/``sched`` if given)."""
     path = Path(path)
     rec = json.loads(path.read_text())
-    model.load_state_dict(load_file(path.parent / rec["model_file"]))
+    model.load_state_dict(load_safetensors(path.parent / rec["model_file"]))
     if opt is not None and rec["stage"] == _stage_of(opt):
-        flat = load_file(path.parent / rec["optim_file"])
+        flat = load_safetensors(path.parent / rec["optim_file"])
         state: dict[int, dict[str, torch.Tensor]] = {}
         for k, v in flat.items():
             if k == "_empty":

@@ -101,9 +101,12 @@ def run(
         total = min(total, max_frames) if total else max_frames
     rep = run_stream(items, pipe, out, guidance=guidance, mcap=mcap, progress=progress, total=total)
     print(f"{rep.processed} frames processed, {len(rep.skipped)} skipped → {out}")
+    if rep.faults:
+        print(f"{len(rep.faults)} frames got a stop command ({rep.faults[0]['reason']}); see report.json")
     for name, s in rep.latency_ms.items():
         print(f"{name:>12}: median {s['median']:8.2f} ms   p90 {s['p90']:8.2f} ms")
-    print(f"{'rate':>12}: {rep.frame_rate_hz:.2f} Hz ({precision}, {device})")
+    rate = f"{rep.frame_rate_hz:.2f} Hz" if rep.processed else "n/a (no frame processed)"
+    print(f"{'rate':>12}: {rate} ({precision}, {device})")
 
 
 def train_runtime_weights(

@@ -16,6 +16,10 @@ the navigator's local planner, and runs the named stages of one frame:
 5. ``plan`` — 31 arcs scored on the cost map, 1-D time-optimal speed
    (:func:`~creste_lab.planning.navigator.plan_step`).
 
+A frame whose model output (the reward, downstream of ``y_bev``) holds NaN or inf — diverged or
+corrupted weights — is not planned on: its command is a stop (mode ``"stop"``, v = ω = 0), logged and kept in
+:attr:`FrameResult.fault` (the cost map would otherwise read the NaN cells as merely unknown).
+
 Precision ``bf16`` runs stages 2–3 under ``torch.autocast(dtype=bfloat16)`` (the AMX units of these CPUs);
 ``channels_last`` converts the convolutional models and inputs; ``compile`` wraps them with
 ``torch.compile`` (falling back to eager, with a warning, where the compiler is unavailable).
@@ -37,11 +41,11 @@ import torch
 from creste_lab.config import PipelineConfig
 from creste_lab.geometry import BevGrid
 from creste_lab.planning.navigator import CostMap, NavCommand, NavigatorConfig, plan_step, reward_to_cost
-from creste_lab.runtime.contract import check_frame
+from creste_lab.runtime.contract import ContractError, check_frame
 from creste_lab.sim.cost import OBSTACLE_HEIGHT_M
 from creste_lab.types import SensorFrame
 
-__all__ = ["RuntimeConfig", "FrameResult", "CrestePipeline", "lidar_obstacles", "STAGES"]
+__all__ = ["RuntimeConfig", "FrameResult", "CrestePipeline", "lidar_obstacles", "non_finite_reason", "STAGES"]
 
 log = logging.getLogger(__name__)
 
@@ -100,6 +104,8 @@ class FrameResult:
     """The arc and speed command."""
     latency_ms: dict[str, float] = field(default_factory=dict)
     """Wall time of each of :data:`STAGES`, milliseconds."""
+    fault: str | None = None
+    """Why :attr:`command` is a stop instead of a plan (non-finite model output), or ``None``."""
 
     @property
     def total_ms(self) -> float:
@@ -129,6 +135,17 @@ def lidar_obstacles(points: np.ndarray, grid: BevGrid, lidar_height_m: float, mi
     return out
 
 
+def non_finite_reason(reward: np.ndarray) -> str | None:
+    """Why a reward map cannot be planned on (NaN or inf cells), or ``None`` when every cell is finite.
+
+    Example:
+        >>> non_finite_reason(np.array([[0.0, np.nan]]))
+        'non-finite model output: 1 of 2 reward cells are NaN or inf'
+    """
+    bad = int(np.count_nonzero(~np.isfinite(reward)))
+    return None if bad == 0 else f"non-finite model output: {bad} of {reward.size} reward cells are NaN or inf"
+
+
 def _autocast(cfg: RuntimeConfig):
     if cfg.precision == "bf16":
         return torch.autocast(device_type="cuda" if cfg.device.startswith("cuda") else "cpu", dtype=torch.bfloat16)
@@ -146,14 +163,17 @@ class CrestePipeline:
         pipeline: the pipeline preset the encoder was exported for.
         config: runtime settings.
         navigator: planner settings.
+        contract_path: the ``contract.json`` the contract came from, named in contract errors.
     """
 
     def __init__(self, encoder: torch.nn.Module, contract: dict, reward: torch.nn.Module | None, pipeline: PipelineConfig,
-                 config: RuntimeConfig = RuntimeConfig(), navigator: NavigatorConfig = NavigatorConfig()) -> None:  # fmt: skip
+                 config: RuntimeConfig = RuntimeConfig(), navigator: NavigatorConfig = NavigatorConfig(),
+                 contract_path: Path | None = None) -> None:  # fmt: skip
         from creste_lab.planning.arcs import make_arcs
         from creste_lab.reward.config import reward_grid
 
         self.config, self.pipeline, self.contract, self.navigator = config, pipeline, contract, navigator
+        self.contract_path = contract_path
         if config.threads is not None:
             torch.set_num_threads(config.threads)
         self.device = torch.device(config.device)
@@ -186,14 +206,32 @@ class CrestePipeline:
     @classmethod
     def from_exports(cls, encoder_dir: str | Path, reward_dir: str | Path | None, config: RuntimeConfig = RuntimeConfig(),
                      navigator: NavigatorConfig = NavigatorConfig()) -> CrestePipeline:  # fmt: skip
-        """Load an encoder export folder and a reward checkpoint folder (``None``: perception only)."""
+        """Load an encoder export folder and a reward checkpoint folder (``None``: perception only).
+
+        Raises:
+            FileNotFoundError: a file of either folder is missing.
+            ValueError: a file is unreadable or the two do not fit together (the message names the file).
+        """
+        from safetensors import SafetensorError
+
         from creste_lab.encoder.export import load_exported
         from creste_lab.reward.train import load_checkpoint
 
         encoder, contract = load_exported(encoder_dir)
-        rec = json.loads((Path(encoder_dir) / "contract.json").read_text())
-        reward = None if reward_dir is None else load_checkpoint(Path(reward_dir))
-        return cls(encoder, contract, reward, PipelineConfig.from_dict(rec["pipeline"]), config, navigator)
+        cpath = Path(encoder_dir) / "contract.json"
+        rec = json.loads(cpath.read_text())  # valid: load_exported read it
+        reward = None
+        if reward_dir is not None:
+            rdir = Path(reward_dir)
+            try:
+                reward = load_checkpoint(rdir)
+            except SafetensorError as e:
+                raise ValueError(f"{rdir / 'reward.safetensors'}: not a readable safetensors file ({e})") from e
+            except (json.JSONDecodeError, KeyError, TypeError) as e:
+                raise ValueError(f"{rdir / 'reward.json'}: not a reward checkpoint record ({type(e).__name__}: {e})") from e
+            except RuntimeError as e:  # load_state_dict: missing keys, shape mismatches
+                raise ValueError(f"{rdir / 'reward.safetensors'}: does not fit the network of {rdir / 'reward.json'} ({e})") from e
+        return cls(encoder, contract, reward, PipelineConfig.from_dict(rec["pipeline"]), config, navigator, cpath)
 
     # ---- stages ---------------------------------------------------------------------------
 
@@ -206,7 +244,12 @@ class CrestePipeline:
         from creste_lab.encoder.model import feature_p2p
         from creste_lab.encoder.targets import sparse_depth_image
 
-        check_frame(frame, self.contract, allow_new_calibration=self.config.allow_new_calibration)
+        try:
+            check_frame(frame, self.contract, allow_new_calibration=self.config.allow_new_calibration)
+        except ContractError as e:
+            if self.contract_path is None:
+                raise
+            raise ContractError(f"{e} (contract {self.contract_path})") from None
         c = frame.calib
         img = torch.from_numpy(frame.image_rgb).permute(2, 0, 1)
         self._rgb[0].copy_(img).div_(255.0)
@@ -282,6 +325,11 @@ class CrestePipeline:
         carrot = np.array([self.navigator.global_planner.carrot_radius_m, 0.0]) if carrot_xy is None else np.asarray(carrot_xy, float)
         r, cm, lat = self.perceive_cost(frame)
         t0 = time.perf_counter()
-        cmd = self.plan(cm, carrot, max(float(v_now), 0.0), goal_distance_m)
+        fault = non_finite_reason(r)
+        if fault is None:
+            cmd = self.plan(cm, carrot, max(float(v_now), 0.0), goal_distance_m)
+        else:
+            log.warning("%s/%s: %s; stop command", frame.sequence, frame.frame, fault)
+            cmd = NavCommand(0.0, 0.0, "stop", None, 0.0, carrot)
         lat["plan"] = (time.perf_counter() - t0) * 1e3
-        return FrameResult(frame.sequence, frame.frame, frame.timestamp_s, r.astype(np.float32), cm, cmd, lat)
+        return FrameResult(frame.sequence, frame.frame, frame.timestamp_s, r.astype(np.float32), cm, cmd, lat, fault)

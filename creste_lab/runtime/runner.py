@@ -9,8 +9,10 @@
 - ``commands.csv``: one row per processed frame with the command and every stage's latency;
 - ``run.mcap`` when asked (JSON messages on ``/creste/command`` and ``/creste/costmap``), streamed into a
   temp file that is renamed only when the run completes;
-- ``report.json``: frames processed and skipped (with reasons), latency per stage (mean, median, p90,
-  max, ms) and the frame rate.
+- ``report.json``: frames processed and skipped (with reasons), frames answered with a stop because the
+  model output was not finite (``faults``), latency per stage (mean, median, p90, max, ms) and the frame
+  rate (``null``, with ``frame_rate_note``, when no frame was processed); with ``source_stats``, the
+  source's own statistics (``source``, e.g. a bag's pairing statistics).
 
 Frames the source could not deliver (:class:`~creste_lab.runtime.sources.Skipped`) and frames the
 pipeline refuses (a contract mismatch, a malformed frame) are logged, listed in the report and skipped;
@@ -28,7 +30,7 @@ import io
 import json
 import logging
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -84,14 +86,25 @@ class RunReport:
     out_dir: Path
     processed: int = 0
     skipped: list[dict] = field(default_factory=list)
+    faults: list[dict] = field(default_factory=list)
+    """Processed frames whose command is a stop (``FrameResult.fault``), with the reason."""
     latency_ms: dict[str, dict[str, float]] = field(default_factory=dict)
     frame_rate_hz: float = float("nan")
+    """Frames per second of the chain (NaN when no frame was processed)."""
     files: list[Path] = field(default_factory=list)
+    source: dict = field(default_factory=dict)
+    """Statistics of the source (``run_stream(source_stats=...)``), e.g. a bag's pairing statistics."""
 
     def to_dict(self) -> dict:
-        """JSON-serialisable summary."""
-        return {"out_dir": str(self.out_dir), "processed": self.processed, "skipped": self.skipped,
-                "latency_ms": self.latency_ms, "frame_rate_hz": self.frame_rate_hz}  # fmt: skip
+        """JSON-serialisable summary (a NaN rate is ``null`` with ``frame_rate_note``)."""
+        rate = self.frame_rate_hz if math.isfinite(self.frame_rate_hz) else None
+        out = {"out_dir": str(self.out_dir), "processed": self.processed, "skipped": self.skipped, "faults": self.faults,
+               "latency_ms": self.latency_ms, "frame_rate_hz": rate}  # fmt: skip
+        if rate is None:
+            out["frame_rate_note"] = "no frame processed (every item was skipped, or the source was empty)"
+        if self.source:
+            out["source"] = self.source
+        return out
 
 
 def latency_summary(rows: list[dict[str, float]]) -> dict[str, dict[str, float]]:
@@ -156,6 +169,7 @@ def run_stream(
     mcap: bool = False,
     progress: bool = True,
     total: int | None = None,
+    source_stats: Callable[[], dict] | None = None,
 ) -> RunReport:
     """Run the chain over a source and write the outputs (module docstring).
 
@@ -168,6 +182,7 @@ def run_stream(
         mcap: also write ``run.mcap``.
         progress: a tqdm bar.
         total: number of items, for the bar.
+        source_stats: called once the source is exhausted; its dict goes into the report as ``source``.
 
     Returns:
         The :class:`RunReport` (also written to ``report.json``).
@@ -200,6 +215,8 @@ def run_stream(
                 skip(item, f"{type(e).__name__}: {e}")
                 continue
             prev = item
+            if res.fault is not None:
+                rep.faults.append({"sequence": item.sequence, "frame": int(item.frame), "reason": res.fault})
             if write_frames:
                 rep.files.append(atomic_write_bytes(out / "frames" / item.sequence / f"{item.frame:06d}.npz", npz_bytes(frame_arrays(res))))
             if sink is not None:
@@ -219,6 +236,8 @@ def run_stream(
         rep.files.append(out / "run.mcap")
     else:
         loop(None)
+    if source_stats is not None:
+        rep.source = source_stats()
     rep.latency_ms = latency_summary(rows)
     if rows:
         rep.frame_rate_hz = 1e3 / rep.latency_ms["total"]["mean"]

@@ -27,9 +27,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save
+from safetensors.torch import save
 
 from creste_lab.data.atomic import atomic_save_json, atomic_write_bytes
+from creste_lab.encoder.export import load_safetensors
 from creste_lab.runtime.pipeline import CrestePipeline
 
 __all__ = ["WEIGHTS_ROOT", "lab_weights", "pack_export", "encoder_window_features", "train_runtime_reward", "score_rewards"]
@@ -63,7 +64,7 @@ def pack_export(src: str | Path, dst: str | Path, *, dtype: torch.dtype = torch.
     ``load_exported`` reads either: ``load_state_dict`` casts into the float32 parameters.
     """
     src, dst = Path(src), Path(dst)
-    sd = load_file(src / "model.safetensors")
+    sd = load_safetensors(src / "model.safetensors")
     packed = {k: (v.to(dtype) if v.is_floating_point() else v).contiguous() for k, v in sd.items()}
     dst.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(dst / "model.safetensors", save(packed))
