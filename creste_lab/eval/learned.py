@@ -16,7 +16,7 @@ torch and the reward package are imported inside the functions.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +24,7 @@ import numpy as np
 
 from creste_lab.eval.costs import AgentObstacles, SimFrame
 from creste_lab.geometry import BevGrid
+from creste_lab.planning.navigator import TorchRewardModel
 from creste_lab.sim.scene import World
 
 __all__ = ["CheckpointRewardModel", "RewardGtFeatures", "load_reward_model"]
@@ -47,34 +48,14 @@ class RewardGtFeatures:
         return world_bev_features(self.world, pose, grid, dynamic=dyn).numpy()
 
 
-@dataclass(eq=False)
-class CheckpointRewardModel:
-    """A trained MS-FCN behind the :class:`~creste_lab.planning.navigator.RewardModel` interface."""
+class CheckpointRewardModel(TorchRewardModel):
+    """A trained MS-FCN behind the :class:`~creste_lab.planning.navigator.RewardModel` interface (channels-last)."""
 
-    module: Any
-    """The ``torch.nn.Module`` (eval mode)."""
-    input_grid: BevGrid
-    """Grid of its input features (the reward grid)."""
-    reward_grid: BevGrid
-    """Grid of its output reward."""
-    valid_mask: np.ndarray | None = None
-    """(H, W) bool FOV of the reward, or ``None``."""
-    path: Path | None = field(default=None)
-    """Where it was loaded from."""
-
-    @property
-    def cost_calibration(self) -> tuple[float, float] | None:
-        """The reward's fixed ``(r_lo, r_hi)`` cost range from training (None: per-frame min–max)."""
-        return getattr(self.module, "cost_calibration", None)
-
-    def __call__(self, bev_features: np.ndarray) -> np.ndarray:
-        """(H, W) reward of one (C, H, W) feature map (channels-last: ~1.6× faster on CPU, same values to fp32 rounding)."""
-        import torch
-
-        x = torch.as_tensor(np.asarray(bev_features, np.float32))[None].contiguous(memory_format=torch.channels_last)
-        with torch.inference_mode():
-            r = self.module(x)
-        return r.detach().numpy().astype(np.float64).reshape(r.shape[-2:])
+    def __init__(self, module: Any, input_grid: BevGrid, reward_grid: BevGrid, valid_mask: np.ndarray | None = None,
+                 path: Path | None = None) -> None:  # fmt: skip
+        """Wrap ``module`` (eval mode, channels-last); ``path`` is where it was loaded from."""
+        super().__init__(module, input_grid, reward_grid, valid_mask=valid_mask, channels_last=True)
+        self.path = path
 
     def make_features(self, world: World, agents: AgentObstacles | None) -> RewardGtFeatures:
         """The feature source this model reads in the embedded world."""
@@ -98,8 +79,6 @@ def load_reward_model(path: str | Path, preset: str = "lab") -> CheckpointReward
     from creste_lab.reward.config import reward_grid
     from creste_lab.reward.train import load_checkpoint
 
-    import torch
-
     spec = reward_grid(get_preset(preset).bev)
-    module = load_checkpoint(Path(path)).to(memory_format=torch.channels_last)
+    module = load_checkpoint(Path(path))
     return CheckpointRewardModel(module, spec.grid, spec.grid, spec.fov_mask(), Path(path))
