@@ -21,6 +21,7 @@ Example:
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -45,6 +46,7 @@ __all__ = [
     "atomic_save_json",
     "is_temp_file",
     "remove_stale_temps",
+    "file_sha256",
 ]
 
 logger = logging.getLogger(__name__)
@@ -279,3 +281,11 @@ def remove_stale_temps(root: str | os.PathLike[str], *, min_age_s: float = 60.0)
         logger.info("removed %d stale temporary file(s) under %s", len(removed), root)
     return removed
 
+
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """Hex sha256 of a file's bytes (read in 1 MiB chunks), e.g. to check a written or shipped file."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()

@@ -143,7 +143,7 @@ def train_runtime_weights(
 
     from creste_lab.data.coda import CodaDataset
     from creste_lab.data.samples import sample_root
-    from creste_lab.runtime.weights import WEIGHTS_ROOT, lab_weights, pack_export, train_runtime_reward
+    from creste_lab.runtime.weights import WEIGHTS_ROOT, lab_weights, pack_export, train_runtime_reward, update_lab_hashes
 
     enc = encoder or lab_weights("encoder")
     pairs = [(r, s) for r in (data or [sample_root()]) for s in CodaDataset(r).sequences()]
@@ -157,4 +157,5 @@ def train_runtime_weights(
         for part in ("reward", "reward_nocf"):
             shutil.rmtree(dst / part, ignore_errors=True)
             shutil.copytree(Path(out) / part, dst / part)
+        update_lab_hashes(dst)  # provenance.json's sha256 of the new files, checked by lab_weights
         log.info("installed the lab weights into %s", dst)

@@ -9,7 +9,10 @@ Layout (``creste_lab/weights/lab/``, installed with the package):
 - ``reward_gt/``, ``reward_gt_nocf/`` — the MS-FCN after Phase III and after Phase I, trained on the
   *ground-truth* structured BEV of the training areas (the closed-loop benchmark's learned rows,
   ``creste-lab evaluate``);
-- ``provenance.json`` — the commands and the data that produced them, and their held-out metrics.
+- ``provenance.json`` — the commands and the data that produced them, their held-out metrics, and under
+  ``sha256`` the digest of every shipped file (:func:`lab_weight_hashes`). :func:`lab_weights` checks a
+  part's files against it and refuses a modified or partial copy; after re-training or re-packing,
+  :func:`update_lab_hashes` (``python -m creste_lab.runtime.weights``) records the new digests.
 
 :func:`train_runtime_reward` is the reward half of the recipe: expert windows of generated sequences
 whose inputs are the *encoder's* structured BEV of each window's first frame (what the robot perceives,
@@ -19,6 +22,7 @@ not the ground truth), then the active-learning loop with the simulated operator
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import shutil
@@ -29,16 +33,23 @@ import numpy as np
 import torch
 from safetensors.torch import save
 
-from creste_lab.data.atomic import atomic_save_json, atomic_write_bytes
+from creste_lab.data.atomic import atomic_save_json, atomic_write_bytes, atomic_write_text, file_sha256
 from creste_lab.encoder.export import load_safetensors
 from creste_lab.runtime.pipeline import CrestePipeline
 
-__all__ = ["WEIGHTS_ROOT", "lab_weights", "pack_export", "encoder_window_features", "train_runtime_reward", "score_rewards"]
+__all__ = ["WEIGHTS_ROOT", "lab_weights", "lab_weight_hashes", "update_lab_hashes", "pack_export", "encoder_window_features",
+           "train_runtime_reward", "score_rewards"]
 
 log = logging.getLogger(__name__)
 
 WEIGHTS_ROOT = Path(__file__).resolve().parents[1] / "weights"
 """Where shipped weights live inside the package."""
+
+LAB_PARTS = ("encoder", "reward", "reward_nocf", "reward_gt", "reward_gt_nocf")
+"""The shipped parts of the ``lab`` weights."""
+
+_SHIPPED = ("*/*.json", "*/*.safetensors", "*.md")
+"""Files of ``weights/lab`` installed with the package (``pyproject.toml``'s package data), ``provenance.json`` aside."""
 
 
 def lab_weights(part: str = "encoder") -> Path:
@@ -47,15 +58,59 @@ def lab_weights(part: str = "encoder") -> Path:
     Raises:
         FileNotFoundError: the part is not shipped in this install (with the command that makes it).
     """
-    parts = ("encoder", "reward", "reward_nocf", "reward_gt", "reward_gt_nocf")
-    if part not in parts:
-        raise ValueError(f"lab_weights: part must be one of {parts}, got {part!r}")
+    if part not in LAB_PARTS:
+        raise ValueError(f"lab_weights: part must be one of {LAB_PARTS}, got {part!r}")
     p = WEIGHTS_ROOT / "lab" / part
     marker = p / ("contract.json" if part == "encoder" else "reward.json")
     if not marker.is_file():
         raise FileNotFoundError(f"no shipped lab {part} weights at {p}; make them with `creste-lab train-runtime-weights` "
                                 "(see creste_lab/runtime/weights.py)")  # fmt: skip
+    _check_hashes(WEIGHTS_ROOT / "lab", part)
     return p
+
+
+def lab_weight_hashes(root: str | Path | None = None) -> dict[str, str]:
+    """``{path relative to root: sha256}`` of every shipped file of the lab weights (default root ``WEIGHTS_ROOT/lab``)."""
+    root = WEIGHTS_ROOT / "lab" if root is None else Path(root)
+    files = sorted({f for pattern in _SHIPPED for f in root.glob(pattern) if f.is_file() and f.name != "provenance.json"})
+    return {f.relative_to(root).as_posix(): file_sha256(f) for f in files}
+
+
+def update_lab_hashes(root: str | Path | None = None) -> Path:
+    """Record :func:`lab_weight_hashes` as ``provenance.json``'s ``sha256`` (the rest of the file is kept); returns its path."""
+    root = WEIGHTS_ROOT / "lab" if root is None else Path(root)
+    path = root / "provenance.json"
+    rec = json.loads(path.read_text()) if path.is_file() else {}
+    rec["sha256"] = lab_weight_hashes(root)
+    return atomic_write_text(path, json.dumps(rec, indent=1, ensure_ascii=False) + "\n")
+
+
+def _check_hashes(root: Path, part: str) -> None:
+    """Refuse a part whose files differ from the digests in ``root/provenance.json`` (naming the file)."""
+    path = root / "provenance.json"
+    try:
+        recorded = json.loads(path.read_text())["sha256"]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError) as e:
+        raise ValueError(f"{path}: no readable 'sha256' table to check the shipped weights against ({type(e).__name__}: {e}); "
+                         "record it with update_lab_hashes()") from e  # fmt: skip
+    mine = {rel: d for rel, d in recorded.items() if rel.startswith(f"{part}/")}
+    if not mine:
+        raise ValueError(f"{path}: lists no sha256 of the {part!r} files; record them with update_lab_hashes()")
+    fix = "reinstall creste-lab, or after re-training run `python -m creste_lab.runtime.weights` to record the new digests"
+    for rel, want in sorted(mine.items()):
+        f = root / rel
+        if not f.is_file():
+            raise FileNotFoundError(f"{f}: listed in {path} but missing (a partial copy of the shipped weights); {fix}")
+        got = _cached_sha256(str(f), f.stat().st_size, f.stat().st_mtime_ns)
+        if got != want:
+            raise ValueError(f"{f}: sha256 {got[:12]}… differs from {want[:12]}… recorded in {path} (a modified or "
+                             f"corrupted copy of the shipped weights); {fix}")  # fmt: skip
+
+
+@functools.lru_cache(maxsize=64)
+def _cached_sha256(path: str, size: int, mtime_ns: int) -> str:
+    """:func:`file_sha256`, once per (file, size, modification time): loading a part twice hashes it once."""
+    return file_sha256(path)
 
 
 def pack_export(src: str | Path, dst: str | Path, *, dtype: torch.dtype = torch.float16) -> Path:
@@ -178,3 +233,8 @@ def score_rewards(encoder_dir: str | Path, rewards: dict[str, str | Path], pairs
         m = evaluate_reward(predict_reward(load_checkpoint(Path(path)), test.features), test, cfg.irl, worlds.__getitem__, annotations=ann_list)
         out[f"heldout_{name}"] = {k: (float(v) if np.isfinite(v) else None) for k, v in dataclasses.asdict(m).items()}
     return out
+
+
+if __name__ == "__main__":  # python -m creste_lab.runtime.weights: record the digests after re-training
+    logging.basicConfig(level=logging.INFO)
+    log.info("recorded the sha256 of the lab weights in %s", update_lab_hashes())

@@ -21,7 +21,6 @@ from ``(seed, frame, stream)``, so frame k does not depend on how many frames ar
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import tempfile
@@ -33,7 +32,7 @@ from tqdm.auto import tqdm
 
 from creste_lab import __version__
 from creste_lab.config import PipelineConfig, get_preset
-from creste_lab.data.atomic import atomic_write_bytes
+from creste_lab.data.atomic import atomic_write_bytes, file_sha256
 from creste_lab.data.coda import CodaDataset, CodaWriter
 from creste_lab.data.npz import npz_bytes
 from creste_lab.geometry import intrinsics_from_fov, se3_inverse
@@ -231,15 +230,6 @@ def simulated_gps(drive: SimulatedDrive, trajectory: Trajectory | None = None) -
     traj = drive.trajectory() if trajectory is None else trajectory
     return simulate_gps(traj.timestamps_s, traj.xyz_m, drive.world.geo, _rng(drive.spec.seed, 0, _GPS), sigma_m=cfg.sim.gps_sigma_m,
                         correlation_s=cfg.sim.gps_correlation_s, vertical_sigma_m=cfg.sim.gps_vertical_sigma_m)  # fmt: skip
-
-
-def file_sha256(path: Path) -> str:
-    """Hex sha256 of a file."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def generate_sequence(spec: GenerateSpec, out_root: str | Path, *, progress: bool = True) -> Path:
