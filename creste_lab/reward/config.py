@@ -232,6 +232,11 @@ class CounterfactualConfig:
     """Mean lateral offset of a control point (paper)."""
     offset_std_m: float = 0.5
     """Standard deviation of the lateral offset (paper)."""
+    offset_per_m: float | None = None
+    """Paper variant: when set, a control point's offset is ``side · N(k·s, k·s·std/mean)`` with k this value
+    and s its arc length from the start (metres), in place of ``N(offset_mean_m, offset_std_m)``: candidates
+    depart gradually and stay in the camera's cone (with k = 0.4, inside a 70° field of view for a straight
+    expert), instead of leaving it beside the robot where the reward is never trained. None: the paper's."""
     epsilon_m: float = 2.5
     """Reference variant: largest offset and the Hausdorff acceptance threshold."""
     num_points: int = 50

@@ -6,7 +6,8 @@ monotone and the reference's ``y(x)`` spline raises, work the same):
 - :func:`paper_counterfactuals` — the paper's: ``num_control = 3`` control points equally spaced
   in arc length, each pushed along the path's left normal by ``side · N(1 m, 0.5 m)`` with the side
   alternating between candidates (half left, half right), then a cubic interpolating spline in arc
-  length through start, the control points and goal;
+  length through start, the control points and goal; with ``offset_per_m = k`` the offset of a control
+  point at arc length s is drawn around k·s instead, so the candidate stays in the camera's cone;
 - :func:`reference_counterfactuals` — the authors' code: magnitudes in ``num/2`` uniform bands
   ``linspace(0, ε, num/2 + 1)`` (ε = 2.5 m), one left and one right path per band, 2 control points
   at pose indices ``linspace(0, T, 4)[1:−1]``, the same spline fit (fixing the reference's left-path
@@ -116,9 +117,16 @@ def paper_counterfactuals(expert_xy: np.ndarray, rng: np.random.Generator, cfg: 
     s_ctrl = s[-1] * np.arange(1, cfg.num_control + 1) / (cfg.num_control + 1)
     p, nrm = _frame_at(xy, s, s_ctrl)
     out = []
+    if cfg.offset_per_m is None:
+        mean, std = np.full(cfg.num_control, cfg.offset_mean_m), np.full(cfg.num_control, cfg.offset_std_m)
+    else:
+        if not cfg.offset_per_m > 0:
+            raise ValueError(f"CounterfactualConfig.offset_per_m must be > 0 or None, got {cfg.offset_per_m}")
+        mean = cfg.offset_per_m * s_ctrl
+        std = mean * (cfg.offset_std_m / cfg.offset_mean_m if cfg.offset_mean_m > 0 else 0.5)
     for i in range(cfg.num):
         side = 1.0 if i % 2 == 0 else -1.0
-        d = side * rng.normal(cfg.offset_mean_m, cfg.offset_std_m, size=cfg.num_control)
+        d = side * rng.normal(mean, std)
         out.append(_fit(xy, s, s_ctrl, p + d[:, None] * nrm, cfg.num_points))
     return CandidateSet(xy, np.stack(out), "paper")
 

@@ -39,6 +39,31 @@ def test_paper_offsets_alternate_sides() -> None:
     assert 0.5 < np.median(np.abs(mid_y)) < 1.6  # control points ~ N(1, 0.5) m off the path
 
 
+def test_paper_default_draws_are_the_papers() -> None:
+    # the default (no offset_per_m) draws N(1, 0.5) per control point from the same stream as before
+    rng = np.random.default_rng(3)
+    cs = paper_counterfactuals(STRAIGHT, np.random.default_rng(3), CounterfactualConfig(num=2, num_control=1))
+    d0, d1 = rng.normal(1.0, 0.5, size=1), -rng.normal(1.0, 0.5, size=1)
+    # one control point at mid-length: the spline through (0, 0), (2.5, d), (5, 0) passes through it
+    np.testing.assert_allclose([cs.candidates[0, 25, 1], cs.candidates[1, 25, 1]], [d0[0], d1[0]], atol=0.02)
+
+
+def test_offsets_grow_with_distance_when_offset_per_m_is_set() -> None:
+    path = np.stack([np.linspace(0.0, 10.0, 50), np.zeros(50)], -1)
+    cfg = CounterfactualConfig(num=200, offset_mean_m=2.0, offset_std_m=1.0, offset_per_m=0.4)
+    cs = paper_counterfactuals(path, np.random.default_rng(4), cfg)
+    y = np.abs(cs.candidates[:, :, 1])
+    x = cs.candidates[:, :, 0]
+    near = np.median([np.interp(2.5, xi, yi) for xi, yi in zip(x, y)])
+    far = np.median([np.interp(7.5, xi, yi) for xi, yi in zip(x, y)])
+    assert 0.7 < near < 1.3 and 2.4 < far < 3.6  # ~ 0.4 * 2.5 m and 0.4 * 7.5 m
+    # a straight expert's candidates stay inside a 70 degree cone (tan 35 = 0.70) for most of their length
+    inside = np.abs(cs.candidates[:, 1:, 1]) <= np.tan(np.radians(35)) * np.maximum(cs.candidates[:, 1:, 0], 1e-9)
+    assert inside.mean() > 0.8
+    with pytest.raises(ValueError, match="offset_per_m"):
+        paper_counterfactuals(path, np.random.default_rng(0), CounterfactualConfig(offset_per_m=-1.0))
+
+
 def test_reference_bands_and_acceptance() -> None:
     cfg = CounterfactualConfig(method="reference")
     cs = reference_counterfactuals(STRAIGHT, np.random.default_rng(2), cfg)
