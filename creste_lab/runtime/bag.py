@@ -6,13 +6,25 @@ or ``sensor_msgs/CompressedImage``), its ``sensor_msgs/CameraInfo`` (intrinsics 
 ``tf2_msgs/TFMessage`` on ``/tf_static`` with the camera ← LiDAR transform, optionally
 ``nav_msgs/Odometry`` (the LiDAR pose in the world) and ``sensor_msgs/NavSatFix``.
 
-Pairing follows the CREStE runtime node (reference §7.2): an image and a sweep make a frame
-when their stamps differ by at most ``max_skew_s``; an image with no sweep that close is a dropped
-LiDAR message and comes out as :class:`~creste_lab.runtime.sources.Skipped`. The default is 50 ms,
-half the 10 Hz period, not the node's 100 ms: at 10 Hz the node pairs an image whose sweep was dropped
-with the *neighbouring* sweep, 100 ms away. A bag that cannot be
-opened raises :class:`BagError`; a message that cannot be decoded, or a bag that ends mid-stream,
-yields a ``Skipped`` item and the reading stops or goes on as far as the bag allows.
+Pairing follows the CREStE runtime node (reference §7.2), by **header stamps only**: an image and a
+sweep make a frame when their stamps differ by at most ``max_skew_s``; an image with no sweep that close
+is a dropped LiDAR message and comes out as :class:`~creste_lab.runtime.sources.Skipped`. The default is
+50 ms, half the 10 Hz period, not the node's 100 ms: at 10 Hz the node pairs an image whose sweep was
+dropped with the *neighbouring* sweep, 100 ms away. Receive times only order the messages: a sweep is
+published ~100 ms after its stamp, so an image waits until the LiDAR, odometry and GPS streams have
+passed its stamp (the nearest sweep, pose and fix are then known), or until an image stamped
+``max_wait_s`` later arrives — a bounded wait, so a stream that stops or runs on another clock never
+holds images until the bag ends. Within the image and the LiDAR topic, a stamp that is not after the
+previous one (a driver that never sets ``header.stamp``) is skipped with a warning rather than paired
+with whatever sweep comes first; a difference of the topics' receive latencies above
+:data:`CLOCK_OFFSET_WARN_S` is warned about as a clock offset.
+
+A bag that cannot be opened, or whose calibration is invalid, raises :class:`BagError`. A message that
+cannot be decoded or holds invalid values — a short image, a cloud field outside its point, a zero
+quaternion — is skipped with a warning naming its topic and time (an image as a ``Skipped`` item); a
+NavSatFix without a fix (status < 0, NaN latitude/longitude) gives the frames near it no fix; a bag that
+ends mid-stream yields a ``Skipped`` item and the frames it holds. :class:`BagStats` counts all of it,
+with the pairing statistics (``creste-lab run --source bag`` puts them in ``report.json``).
 """
 
 from __future__ import annotations
@@ -20,7 +32,7 @@ from __future__ import annotations
 import logging
 from collections import deque
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +41,7 @@ from creste_lab.geometry import se3_inverse
 from creste_lab.runtime.sources import Skipped, SourceItem
 from creste_lab.types import Calibration, GpsFix, SensorFrame
 
-__all__ = ["BagError", "BagTopics", "write_bag", "bag_frames", "quat_to_matrix", "matrix_to_quat"]
+__all__ = ["BagError", "BagTopics", "BagStats", "write_bag", "bag_frames", "quat_to_matrix", "matrix_to_quat"]
 
 log = logging.getLogger(__name__)
 
@@ -263,14 +275,18 @@ def _image(msg) -> np.ndarray:
     if hasattr(msg, "format"):  # CompressedImage
         import cv2
 
-        img = cv2.imdecode(np.asarray(msg.data, np.uint8), cv2.IMREAD_COLOR)
+        buf = np.asarray(msg.data, np.uint8)
+        img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None  # OpenCV asserts on an empty buffer
         if img is None:
-            raise BagError("CompressedImage: could not decode the image")
+            raise BagError(f"CompressedImage: could not decode the image ({buf.size} bytes)")
         return np.ascontiguousarray(img[..., ::-1])
     enc = msg.encoding.lower()
     if enc not in ("rgb8", "bgr8"):
         raise BagError(f"Image: encoding {msg.encoding!r} is not supported (rgb8, bgr8, or a CompressedImage)")
-    a = np.asarray(msg.data, np.uint8).reshape(msg.height, msg.step)[:, : 3 * msg.width].reshape(msg.height, msg.width, 3)
+    h, w, step, n = int(msg.height), int(msg.width), int(msg.step), len(msg.data)
+    if step < 3 * w or n != h * step:
+        raise BagError(f"Image: {n} bytes of data for height {h} × step {step} (width {w}, {enc}): a short or malformed message")
+    a = np.asarray(msg.data, np.uint8).reshape(h, step)[:, : 3 * w].reshape(h, w, 3)
     return (a if enc == "rgb8" else a[..., ::-1]).copy()  # a writable copy, not a view of the message buffer
 
 
@@ -279,27 +295,132 @@ def _points(msg) -> np.ndarray:
     for n in ("x", "y", "z"):
         if n not in names or names[n].datatype != 7:
             raise BagError(f"PointCloud2: field {n!r} missing or not float32")
-    n = int(msg.width) * int(msg.height)
-    raw = np.asarray(msg.data, np.uint8).reshape(n, msg.point_step) if n else np.zeros((0, msg.point_step), np.uint8)
+    step, n = int(msg.point_step), int(msg.width) * int(msg.height)
+    used = [c for c in ("x", "y", "z", "intensity") if c in names]
+    for c in used:
+        if not 0 <= names[c].offset <= step - 4:
+            raise BagError(f"PointCloud2: field {c!r} at offset {names[c].offset} does not fit a {step}-byte point")
+    if len(msg.data) < n * step:
+        raise BagError(f"PointCloud2: {len(msg.data)} bytes of data for {n} points of {step} bytes: a short or malformed message")
+    raw = np.asarray(msg.data, np.uint8)[: n * step].reshape(n, step)
     cols = [raw[:, names[c].offset : names[c].offset + 4].copy().view(np.float32)[:, 0] for c in ("x", "y", "z")]
     inten = raw[:, names["intensity"].offset : names["intensity"].offset + 4].copy().view(np.float32)[:, 0] if "intensity" in names else np.zeros(n, np.float32)
     pts = np.stack([*cols, inten], 1).astype(np.float32)
     return pts[np.isfinite(pts).all(1) & (np.abs(pts[:, :3]).sum(1) > 0)]
 
 
-def bag_frames(path: str | Path, *, topics: BagTopics = BagTopics(), max_skew_s: float = 0.05, sequence: str | None = None,
-               calibration: Calibration | None = None) -> Iterator[SourceItem]:  # fmt: skip
+def _pose(msg) -> np.ndarray:
+    p, q = msg.pose.pose.position, msg.pose.pose.orientation
+    if not np.isfinite([p.x, p.y, p.z, q.x, q.y, q.z, q.w]).all():
+        raise BagError("Odometry: NaN or inf in the pose")
+    pose = np.eye(4)
+    pose[:3, :3] = quat_to_matrix(q.x, q.y, q.z, q.w)
+    pose[:3, 3] = (p.x, p.y, p.z)
+    return pose
+
+
+def _fix(msg) -> GpsFix | None:
+    """The fix of a NavSatFix, or ``None`` for "no fix" (status < 0, or NaN latitude/longitude as drivers report it)."""
+    lat, lon = float(msg.latitude), float(msg.longitude)
+    if int(msg.status.status) < 0 or not (np.isfinite(lat) and np.isfinite(lon)):
+        return None
+    var = float(msg.position_covariance[0])
+    if not np.isfinite(var):
+        raise BagError(f"NavSatFix: position covariance {var} is not finite")
+    try:
+        return GpsFix(lat, lon, float(msg.altitude), float(np.sqrt(max(var, 0.0))))
+    except ValueError as e:
+        raise BagError(f"NavSatFix: {e}") from e
+
+
+CLOCK_OFFSET_WARN_S = 0.5
+"""Difference of the image and LiDAR topics' receive latencies (receive time − header stamp) above which
+:func:`bag_frames` warns of a clock offset between the sensors (a sweep is published ~0.1 s after its stamp)."""
+
+_MAX_BUFFER = 64
+"""Most images waiting for their sweep, and most sweeps / poses / fixes kept for pairing."""
+
+_CLOCK_CHECK_AFTER = 20
+"""Images after which the clock-offset check first runs (again at the end of the bag)."""
+
+
+@dataclass
+class BagStats:
+    """What :func:`bag_frames` read and how it paired, filled while the bag is read (pass one in to see it)."""
+
+    images: int = 0
+    """Image messages read (decodable or not)."""
+    sweeps: int = 0
+    """Sweeps decoded."""
+    paired: int = 0
+    """Images paired with a sweep within ``max_skew_s``."""
+    unpaired: int = 0
+    """Images with no sweep within ``max_skew_s`` (dropped LiDAR messages, or a clock offset)."""
+    skipped_messages: dict[str, int] = field(default_factory=dict)
+    """Messages skipped as undecodable or invalid, per topic (such images also come out as ``Skipped`` items)."""
+    no_fix: int = 0
+    """NavSatFix messages without a fix (status < 0 or NaN latitude/longitude)."""
+    out_of_order: dict[str, int] = field(default_factory=dict)
+    """Image / sweep messages skipped because their header stamp is not after the topic's previous one."""
+    max_pending_images: int = 0
+    """Most images that waited for their sweep at once."""
+    clock_offset_ms: float | None = None
+    """LiDAR header stamps minus image header stamps of data received together (median), ms; ``None`` until known."""
+    warnings: list[str] = field(default_factory=list)
+    """The warnings logged about the bag."""
+    _skew_ns: list[int] = field(default_factory=list, repr=False)
+    _latency_ns: dict[str, deque] = field(default_factory=dict, repr=False)
+
+    def to_dict(self) -> dict:
+        """JSON-serialisable summary (medians and maxima in ms)."""
+        sk = np.asarray(self._skew_ns, np.float64) / 1e6
+        return {"images": self.images, "sweeps": self.sweeps, "paired": self.paired, "unpaired": self.unpaired,
+                "median_skew_ms": float(np.median(sk)) if sk.size else None, "max_skew_ms": float(sk.max()) if sk.size else None,
+                "receive_latency_ms": {t: float(np.median(v)) / 1e6 for t, v in self._latency_ns.items()},
+                "clock_offset_ms": self.clock_offset_ms, "skipped_messages": dict(self.skipped_messages), "no_fix": self.no_fix,
+                "out_of_order": dict(self.out_of_order), "max_pending_images": self.max_pending_images, "warnings": list(self.warnings)}  # fmt: skip
+
+    def _warn(self, text: str) -> None:
+        self.warnings.append(text)
+        log.warning("%s", text)
+
+    def _count(self, topic: str) -> None:
+        self.skipped_messages[topic] = self.skipped_messages.get(topic, 0) + 1
+
+    def _skip(self, path: Path, topic: str, t_ns: int, why: str) -> None:
+        self._count(topic)
+        log.warning("%s: %s message at %.3f s: %s; skipped", path, topic, t_ns * 1e-9, why)
+
+    def _check_clock(self, path: Path, topics: BagTopics) -> None:
+        lat = self._latency_ns
+        if topics.image not in lat or topics.points not in lat:
+            return
+        off_ns = float(np.median(lat[topics.image]) - np.median(lat[topics.points]))
+        first = self.clock_offset_ms is None or abs(self.clock_offset_ms) <= CLOCK_OFFSET_WARN_S * 1e3
+        self.clock_offset_ms = off_ns / 1e6
+        if first and abs(off_ns) > CLOCK_OFFSET_WARN_S * 1e9:
+            self._warn(f"{path}: the header stamps of {topics.points} are {abs(off_ns) / 1e6:.0f} ms "
+                       f"{'behind' if off_ns < 0 else 'ahead of'} those of {topics.image}, judged by the receive times: a clock "
+                       "offset between the sensors? Images pair with sweeps by header stamp, so pairs are missing or wrong; "
+                       "synchronise the clocks (PTP / chrony) or restamp the bag")  # fmt: skip
+
+
+def bag_frames(path: str | Path, *, topics: BagTopics = BagTopics(), max_skew_s: float = 0.05, max_wait_s: float = 1.0,
+               sequence: str | None = None, calibration: Calibration | None = None,
+               stats: BagStats | None = None) -> Iterator[SourceItem]:  # fmt: skip
     """Frames of a ROS1/ROS2 bag (module docstring): :class:`SensorFrame` or :class:`Skipped`, in image order.
 
     Args:
         path: a ``.bag`` file or a ROS2 bag folder.
         topics: topic names.
-        max_skew_s: largest image–sweep stamp difference of a frame (module docstring).
+        max_skew_s: largest image–sweep header-stamp difference of a frame (module docstring).
+        max_wait_s: an image waits for its sweep (and pose, fix) until an image stamped this much later arrives.
         sequence: sequence name of the frames (default: the bag's stem).
         calibration: use this instead of ``camera_info`` + ``/tf_static``.
+        stats: filled with the pairing statistics, skipped messages and warnings while reading.
 
     Raises:
-        BagError: the bag cannot be opened, or has no image/point topic.
+        BagError: the bag cannot be opened, has no image/point topic, or its calibration is invalid.
     """
     _require_rosbags()
     from rosbags.highlevel import AnyReader
@@ -318,93 +439,159 @@ def bag_frames(path: str | Path, *, topics: BagTopics = BagTopics(), max_skew_s:
                 raise BagError(f"{path}: topic {need!r} not in the bag (has {sorted(by_topic)})")
         if calibration is None and (topics.camera_info not in by_topic or topics.tf_static not in by_topic):
             raise BagError(f"{path}: need {topics.camera_info!r} and {topics.tf_static!r} for the calibration, or pass calibration=")
-        yield from _pair(reader, path, seq, topics, max_skew_s, calibration)
+        pairing = _Pairing(path, seq, topics, max_skew_s, max_wait_s, calibration, BagStats() if stats is None else stats, set(by_topic))
+        yield from pairing.read(reader)
     finally:
         reader.close()
 
 
-def _pair(reader, path: Path, seq: str, topics: BagTopics, skew: float, calib: Calibration | None) -> Iterator[SourceItem]:
-    wanted = {topics.image, topics.points, topics.camera_info, topics.tf_static, topics.odometry, topics.gps}
-    conns = [c for c in reader.connections if c.topic in wanted]
-    info = tf = None
-    poses: deque = deque(maxlen=64)  # (t, T_world_lidar)
-    gps: GpsFix | None = None
-    clouds: deque = deque()  # (t, points)
-    pending: deque = deque()  # (index, t, image)
-    n_img = 0
+class _Pairing:
+    """One read of a bag: the buffers that pair each image with its sweep, pose and fix by header stamp."""
 
-    skew_ns = int(round(skew * 1e9))
+    def __init__(self, path: Path, seq: str, topics: BagTopics, skew_s: float, wait_s: float, calib: Calibration | None,
+                 stats: BagStats, present: set[str]) -> None:  # fmt: skip
+        self.path, self.seq, self.topics, self.calib, self.stats = path, seq, topics, calib, stats
+        self.skew_s, self.skew_ns, self.wait_ns = skew_s, int(round(skew_s * 1e9)), int(round(wait_s * 1e9))
+        self.waits = [t for t in (topics.points, topics.odometry, topics.gps) if t in present]  # streams an image waits for
+        self.mark: dict[str, int] = {}  # newest header stamp per topic
+        self.info = self.tf = None
+        self.clouds: deque = deque(maxlen=_MAX_BUFFER)  # (stamp, points), increasing stamps
+        self.poses: deque = deque(maxlen=_MAX_BUFFER)  # (stamp, T_world_lidar)
+        self.fixes: deque = deque(maxlen=_MAX_BUFFER)  # (stamp, GpsFix | None)
+        self.pending: deque = deque()  # (index, stamp, image), increasing stamps
+        self.n_img = 0
 
-    def emit_ready(now: int | float) -> Iterator[SourceItem]:
-        nonlocal calib
-        while pending:
-            k, t, img = pending[0]
-            if not now > t:  # messages with this image's stamp may still come
-                return
-            match = min(clouds, key=lambda c: abs(c[0] - t), default=None)
-            if match is not None and abs(match[0] - t) <= skew_ns and (now - t > skew_ns or match[0] >= t):
-                pending.popleft()
-                if calib is None:
-                    if info is None or tf is None:
-                        yield Skipped(seq, k, t * 1e-9, "no camera_info / tf_static before this image")
-                        continue
-                    try:
-                        calib = _calibration(info, tf, topics)
-                    except (BagError, ValueError) as e:
-                        raise BagError(f"{path}: bad calibration: {e}") from e
-                pose = min(poses, key=lambda q: abs(q[0] - t))[1] if poses else np.eye(4)
-                try:
-                    yield SensorFrame(seq, k, t * 1e-9, img, match[1], calib, pose.copy(), gps)
-                except ValueError as e:
-                    yield Skipped(seq, k, t * 1e-9, f"{type(e).__name__}: {e}")
-            elif now - t > skew_ns:
-                pending.popleft()
-                yield Skipped(seq, k, t * 1e-9, f"no LiDAR sweep within {skew * 1e3:.0f} ms of the image (dropped LiDAR message)")
-            else:
-                return
-            while clouds and clouds[0][0] < t - skew_ns:
-                clouds.popleft()
-
-    count = 0
-    try:
-        for conn, t_ns, raw in reader.messages(connections=conns):
+    def read(self, reader) -> Iterator[SourceItem]:
+        """Every item of the bag, resolving images as soon as the streams they wait for have passed their stamp."""
+        t = self.topics
+        conns = [c for c in reader.connections if c.topic in {t.image, t.points, t.camera_info, t.tf_static, t.odometry, t.gps}]
+        messages, count = iter(reader.messages(connections=conns)), 0
+        while True:
+            try:
+                conn, t_ns, raw = next(messages)
+            except StopIteration:
+                break
+            except Exception as e:  # a truncated or corrupt bag body (rosbags raises several types)
+                why = f"{self.path}: bag ended unexpectedly after {count} messages ({type(e).__name__}: {e})"
+                yield Skipped(self.seq, self.n_img, float("nan"), why)
+                break
             count += 1
-            yield from emit_ready(int(t_ns))
             try:
                 msg = reader.deserialize(raw, conn.msgtype)
-            except Exception as e:
-                if conn.topic == topics.image:
-                    yield Skipped(seq, n_img, float("nan"), f"message {count} on {conn.topic}: cannot decode ({type(e).__name__})")
-                    n_img += 1
+            except Exception as e:  # a corrupt record: rosbags raises several types
+                yield from self._undecodable(conn.topic, int(t_ns), f"cannot decode ({type(e).__name__}: {e})")
                 continue
-            if conn.topic == topics.camera_info:
-                info = msg
-            elif conn.topic == topics.tf_static:
-                tf = msg
-            elif conn.topic == topics.odometry:
-                p, q = msg.pose.pose.position, msg.pose.pose.orientation
-                pose = np.eye(4)
-                pose[:3, :3] = quat_to_matrix(q.x, q.y, q.z, q.w)
-                pose[:3, 3] = (p.x, p.y, p.z)
-                poses.append((_stamp_ns(msg), pose))
-            elif conn.topic == topics.gps:
-                sig = float(np.sqrt(max(msg.position_covariance[0], 0.0)))
-                gps = GpsFix(float(msg.latitude), float(msg.longitude), float(msg.altitude), sig)
-            elif conn.topic == topics.points:
+            yield from self._message(conn.topic, msg, int(t_ns))
+            yield from self._ready(final=False)
+        yield from self._ready(final=True)
+        self._summary()
+
+    def _undecodable(self, topic: str, t_ns: int, why: str) -> Iterator[SourceItem]:
+        if topic == self.topics.image:  # a Skipped item, which the runner logs
+            self.stats.images += 1
+            self.stats._count(topic)
+            yield Skipped(self.seq, self.n_img, t_ns * 1e-9, f"{topic} message at {t_ns * 1e-9:.3f} s (receive time): {why}")
+            self.n_img += 1
+        else:
+            self.stats._skip(self.path, topic, t_ns, f"{why} (receive time)")
+
+    def _message(self, topic: str, msg, t_ns: int) -> Iterator[SourceItem]:
+        t, st = self.topics, self.stats
+        if topic == t.camera_info:
+            self.info = msg
+            return
+        if topic == t.tf_static:
+            self.tf = msg
+            return
+        stamp = _stamp_ns(msg)
+        st._latency_ns.setdefault(topic, deque(maxlen=256)).append(t_ns - stamp)
+        if topic in (t.image, t.points) and topic in self.mark and stamp <= self.mark[topic]:
+            yield from self._out_of_order(topic, stamp)
+            return
+        self.mark[topic] = max(stamp, self.mark.get(topic, stamp))
+        try:
+            if topic == t.image:
+                k = self.n_img
+                self.n_img += 1
+                st.images += 1
                 try:
-                    clouds.append((_stamp_ns(msg), _points(msg)))
-                except BagError as e:
-                    log.warning("%s: %s", path, e)
-            elif conn.topic == topics.image:
-                t = _stamp_ns(msg)
-                try:
-                    pending.append((n_img, t, _image(msg)))
-                except BagError as e:
-                    yield Skipped(seq, n_img, t * 1e-9, str(e))
-                n_img += 1
-    except BagError:
-        raise
-    except Exception as e:  # a truncated or corrupt bag body
-        yield Skipped(seq, n_img, float("nan"), f"bag ended unexpectedly after {count} messages ({type(e).__name__}: {e})")
-        return
-    yield from emit_ready(float("inf"))
+                    self.pending.append((k, stamp, _image(msg)))
+                except (BagError, ValueError) as e:
+                    st._count(topic)
+                    yield Skipped(self.seq, k, stamp * 1e-9, f"{topic} message at {stamp * 1e-9:.3f} s: {e}")
+                st.max_pending_images = max(st.max_pending_images, len(self.pending))
+                if st.images == _CLOCK_CHECK_AFTER:
+                    st._check_clock(self.path, t)
+            elif topic == t.points:
+                self.clouds.append((stamp, _points(msg)))
+                st.sweeps += 1
+            elif topic == t.odometry:
+                self.poses.append((stamp, _pose(msg)))
+            elif topic == t.gps:
+                fix = _fix(msg)
+                st.no_fix += fix is None
+                self.fixes.append((stamp, fix))
+        except (BagError, ValueError) as e:  # BagError is a ValueError; numpy raises ValueError on malformed buffers
+            st._skip(self.path, topic, stamp, str(e))
+
+    def _out_of_order(self, topic: str, stamp: int) -> Iterator[SourceItem]:
+        st = self.stats
+        if topic not in st.out_of_order:
+            st._warn(f"{self.path}: {topic} header stamps do not increase (a stamp of {stamp * 1e-9:.3f} s after "
+                     f"{self.mark[topic] * 1e-9:.3f} s): such messages are skipped; does the driver set header.stamp?")  # fmt: skip
+        st.out_of_order[topic] = st.out_of_order.get(topic, 0) + 1
+        if topic == self.topics.image:
+            st.images += 1
+            yield Skipped(self.seq, self.n_img, stamp * 1e-9, f"{topic}: header stamp {stamp * 1e-9:.3f} s is not after the previous "
+                          f"image's {self.mark[topic] * 1e-9:.3f} s (stamps not set by the driver?)")  # fmt: skip
+            self.n_img += 1
+
+    def _ready(self, final: bool) -> Iterator[SourceItem]:
+        """Resolve the waiting images whose streams have passed their stamp (all of them at the end of the bag)."""
+        while self.pending:
+            k, stamp, img = self.pending[0]
+            late = self.mark.get(self.topics.image, stamp) - stamp >= self.wait_ns or len(self.pending) > _MAX_BUFFER
+            if not (final or late) and any(self.mark.get(w, stamp - 1) < stamp for w in self.waits):
+                return
+            self.pending.popleft()
+            yield self._resolve(k, stamp, img)
+            lo = (self.pending[0][1] if self.pending else stamp) - self.skew_ns  # later images cannot use older sweeps
+            while self.clouds and self.clouds[0][0] < lo:
+                self.clouds.popleft()
+
+    def _resolve(self, k: int, stamp: int, img: np.ndarray) -> SourceItem:
+        st, t_s = self.stats, stamp * 1e-9
+        cloud = _nearest(self.clouds, stamp)
+        if cloud is None or abs(cloud[0] - stamp) > self.skew_ns:
+            st.unpaired += 1
+            near = "" if cloud is None else f"; nearest sweep {abs(cloud[0] - stamp) * 1e-6:.0f} ms away"
+            return Skipped(self.seq, k, t_s, f"no LiDAR sweep within {self.skew_s * 1e3:.0f} ms of the image (dropped LiDAR message{near})")
+        st.paired += 1
+        st._skew_ns.append(abs(cloud[0] - stamp))
+        if self.calib is None:
+            if self.info is None or self.tf is None:
+                return Skipped(self.seq, k, t_s, f"no {self.topics.camera_info} / {self.topics.tf_static} before this image")
+            try:
+                self.calib = _calibration(self.info, self.tf, self.topics)
+            except (BagError, ValueError) as e:
+                raise BagError(f"{self.path}: bad calibration in {self.topics.camera_info} / {self.topics.tf_static}: {e}") from e
+        pose, fix = _nearest(self.poses, stamp), _nearest(self.fixes, stamp)
+        try:
+            return SensorFrame(self.seq, k, t_s, img, cloud[1], self.calib, np.eye(4) if pose is None else pose[1].copy(),
+                               None if fix is None else fix[1])  # fmt: skip
+        except ValueError as e:
+            return Skipped(self.seq, k, t_s, f"{type(e).__name__}: {e}")
+
+    def _summary(self) -> None:
+        st = self.stats
+        st._check_clock(self.path, self.topics)
+        if st.images and st.unpaired > st.images / 2:
+            st._warn(f"{self.path}: {st.unpaired} of {st.images} images had no {self.topics.points} sweep within "
+                     f"{self.skew_s * 1e3:.0f} ms of their header stamp")  # fmt: skip
+        log.info("%s: %d images, %d sweeps, %d paired, %d unpaired, skipped messages %s", self.path, st.images, st.sweeps,
+                 st.paired, st.unpaired, st.skipped_messages or "none")  # fmt: skip
+
+
+def _nearest(buf: deque, stamp: int):
+    """The ``(stamp, value)`` entry of ``buf`` nearest ``stamp`` (the earlier one on a tie), or ``None``."""
+    return min(buf, key=lambda e: abs(e[0] - stamp)) if buf else None

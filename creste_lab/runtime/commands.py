@@ -66,7 +66,7 @@ def run(
     cfg = RuntimeConfig(device=device, precision=precision, channels_last=channels_last, compile=compile, threads=threads,
                         allow_new_calibration=allow_new_calibration)  # fmt: skip
     pipe = CrestePipeline.from_exports(encoder or lab_weights("encoder"), reward or lab_weights("reward"), cfg)
-    guidance, total = None, None
+    guidance, total, stats = None, None, None
     if source == "coda":
         from creste_lab.data.coda import CodaDataset
         from creste_lab.data.samples import sample_root
@@ -85,11 +85,12 @@ def run(
             else:
                 guidance = PathGuidance(ds.poses(seqs[0]).xyz_m[:, :2])
     elif source == "bag":
-        from creste_lab.runtime.bag import bag_frames
+        from creste_lab.runtime.bag import BagStats, bag_frames
 
         if path is None:
             raise SystemExit("creste-lab run --source bag needs --path BAG")
-        items = bag_frames(path)
+        stats = BagStats()
+        items = bag_frames(path, stats=stats)
     else:
         from creste_lab.sim.generate import GenerateSpec, plan_drive
 
@@ -99,7 +100,8 @@ def run(
     if max_frames is not None:
         items = itertools.islice(items, max_frames)
         total = min(total, max_frames) if total else max_frames
-    rep = run_stream(items, pipe, out, guidance=guidance, mcap=mcap, progress=progress, total=total)
+    rep = run_stream(items, pipe, out, guidance=guidance, mcap=mcap, progress=progress, total=total,
+                     source_stats=None if stats is None else stats.to_dict)  # fmt: skip
     print(f"{rep.processed} frames processed, {len(rep.skipped)} skipped → {out}")
     if rep.faults:
         print(f"{len(rep.faults)} frames got a stop command ({rep.faults[0]['reason']}); see report.json")
