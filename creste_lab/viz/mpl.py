@@ -5,9 +5,12 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.axes import Axes
+from matplotlib.cm import ScalarMappable
+from matplotlib.colors import Normalize
 from matplotlib.patches import Patch
 
 from creste_lab.geometry import BevGrid, RasterGrid
+from creste_lab.planning.arcs import ArcScores, ArcSet
 from creste_lab.sim.scene import Terrain
 
 __all__ = [
@@ -22,6 +25,9 @@ __all__ = [
     "plot_bev_map",
     "plot_bev_cost",
     "plot_bev_change",
+    "plot_bev_policy",
+    "plot_bev_rgb",
+    "plot_bev_arcs",
 ]
 
 TERRAIN_RGB = {
@@ -234,3 +240,126 @@ def plot_bev_change(ax: Axes, delta: np.ndarray, grid: BevGrid, *, label: str = 
     _bev_image(ax, np.ma.masked_array(d, ~ok), grid, cm, label=label, title=title, vmin=-lim, vmax=lim)
     return ax
 
+
+
+def plot_bev_policy(ax: Axes, move_rc: np.ndarray, grid: BevGrid, *, every: int = 2, color: str = "w",
+                    mask: np.ndarray | None = None, **kw) -> Axes:  # fmt: skip
+    """Arrows of a grid policy's expected move per cell, over a BEV drawn by :func:`plot_bev_map`.
+
+    ``move_rc`` is what :func:`creste_lab.reward.mdp.expected_move` returns for one map, the expected
+    (Δrow, Δcol) in cells. Arrows are drawn in the ego frame (forward up, the robot's right to the
+    right), at every ``every``-th cell, with a length of ``0.8·every`` cells per cell moved, so that
+    neighbouring arrows do not overlap.
+
+    Args:
+        ax: the axes.
+        move_rc: (2, H, W) expected move (Δrow, Δcol) per cell, cells.
+        grid: the grid the policy lives on.
+        every: draw one arrow per ``every × every`` block of cells.
+        color: arrow colour.
+        mask: optional (H, W) bool cells to draw arrows in.
+        **kw: passed to ``ax.quiver``.
+
+    Returns:
+        ``ax``.
+
+    Raises:
+        ValueError: if ``move_rc`` is not (2, H, W) on ``grid`` or ``every < 1``.
+    """
+    m = np.asarray(move_rc, dtype=np.float64)
+    if m.shape != (2,) + grid.shape:
+        raise ValueError(f"plot_bev_policy: move_rc {m.shape} must be (2, {grid.rows}, {grid.cols}) like the grid")
+    if every < 1:
+        raise ValueError(f"plot_bev_policy: every must be >= 1, got {every}")
+    keep = np.ones(grid.shape, bool) if mask is None else np.asarray(mask, bool)
+    if keep.shape != grid.shape:
+        raise ValueError(f"plot_bev_policy: mask {keep.shape} does not match grid {grid.shape}")
+    r, c = np.mgrid[0 : grid.rows : every, 0 : grid.cols : every]
+    sel = keep[r, c]
+    xy = grid.cell_to_world(np.stack([r[sel], c[sel]], -1))  # cell centres, metres
+    # Display axes are (−y, x): a move of +1 column is −res in y (display +res), +1 row is −res in x.
+    u = m[1][r[sel], c[sel]] * grid.resolution_m
+    v = -m[0][r[sel], c[sel]] * grid.resolution_m
+    kw.setdefault("width", 0.004)
+    ax.quiver(-xy[:, 1], xy[:, 0], u, v, color=color, angles="xy", scale_units="xy", scale=1.0 / (0.8 * every), **kw)
+    return ax
+
+
+def plot_bev_arcs(ax: Axes, arcs: ArcSet, scores: ArcScores, *, chosen: int | None = None, cmap: str = "plasma",
+                  label: str = "arc score (path + goal cost)", carrot_xy: np.ndarray | None = None) -> Axes:  # fmt: skip
+    """The local planner's arc fan over a BEV map (:func:`plot_bev_cost`), each arc coloured by its score.
+
+    Arcs start at the ego origin. Feasible arcs get a colour from ``cmap`` over the range of the finite
+    scores, with a colour bar labelled ``label``; infeasible arcs (score ``+inf``) are dotted grey; the
+    ``chosen`` arc is drawn thick with a black outline; the carrot, when given, is a gold star.
+
+    Args:
+        ax: the axes.
+        arcs: the arc fan (:func:`creste_lab.planning.arcs.make_arcs`).
+        scores: their scores (:func:`creste_lab.planning.arcs.score_arcs`).
+        chosen: index of the arc to highlight (e.g. ``scores.best``), or None.
+        cmap: colormap of the finite scores (low = dark).
+        label: colour-bar label.
+        carrot_xy: optional (2,) ego-frame carrot, metres.
+
+    Returns:
+        ``ax``.
+
+    Raises:
+        ValueError: if ``scores`` does not have one entry per arc.
+    """
+    total = np.asarray(scores.total, dtype=np.float64)
+    if total.shape != (len(arcs),):
+        raise ValueError(f"plot_bev_arcs: {total.shape[0] if total.ndim else 0} scores for {len(arcs)} arcs")
+    finite = np.isfinite(total)
+    lo, hi = (float(total[finite].min()), float(total[finite].max())) if finite.any() else (0.0, 1.0)
+    norm = Normalize(vmin=lo, vmax=max(hi, lo + 1e-9))
+    cm = plt.get_cmap(cmap)
+    for n in range(len(arcs)):
+        xy = np.concatenate([np.zeros((1, 2)), arcs.xy_m[n]])
+        if not finite[n]:
+            ax.plot(-xy[:, 1], xy[:, 0], ":", color="0.55", lw=0.9)
+            continue
+        if n == chosen:
+            ax.plot(-xy[:, 1], xy[:, 0], "-", color="k", lw=4.5)
+        ax.plot(-xy[:, 1], xy[:, 0], "-", color=cm(norm(total[n])), lw=2.5 if n == chosen else 1.2)
+    if carrot_xy is not None:
+        ax.plot(-carrot_xy[1], carrot_xy[0], "*", color="gold", mec="k", ms=14, label="carrot")
+    plt.colorbar(ScalarMappable(norm=norm, cmap=cm), ax=ax, fraction=0.046, pad=0.03, label=label)
+    return ax
+
+
+def plot_bev_rgb(ax: Axes, rgb: np.ndarray, grid: BevGrid, *, mask: np.ndarray | None = None,
+                 background: float = 0.3, title: str | None = None) -> Axes:  # fmt: skip
+    """An (H, W, 3) colour image on a BEV grid (e.g. camera colours lifted into the BEV), axes in metres.
+
+    Drawn in the ego frame like :func:`plot_bev_map` (forward up, the robot's right to the right, the
+    robot a black triangle). Cells outside ``mask`` (e.g. cells no pixel landed in) are a flat grey of
+    level ``background``.
+
+    Args:
+        ax: the axes.
+        rgb: (H, W, 3) float colours in [0, 1] on ``grid``.
+        grid: the grid the image lives on.
+        mask: optional (H, W) bool cells to show.
+        background: grey level in [0, 1] of the cells outside ``mask``.
+        title: optional axes title.
+
+    Returns:
+        ``ax``.
+
+    Raises:
+        ValueError: if ``rgb`` is not (H, W, 3) on ``grid`` or the mask does not match.
+    """
+    img = np.asarray(rgb, dtype=np.float64)
+    if img.shape != grid.shape + (3,):
+        raise ValueError(f"plot_bev_rgb: image {img.shape} must be ({grid.rows}, {grid.cols}, 3) like the grid")
+    _, m = _check_map(img[..., 0], grid, mask, "plot_bev_rgb")
+    shown = np.where(m[..., None], np.clip(img, 0.0, 1.0), background)
+    ax.imshow(shown, extent=_bev_extent(grid), interpolation="nearest")
+    ax.plot([0], [0], marker=(3, 0, 0), ms=9, color="k")
+    ax.set_xlabel("−y (right) [m]")
+    ax.set_ylabel("x (forward) [m]")
+    if title:
+        ax.set_title(title, fontsize=9)
+    return ax
