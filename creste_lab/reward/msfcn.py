@@ -16,6 +16,10 @@ Layout (a *ConvLayer* is conv (padding k//2, no bias) → BN → ReLU; all convs
 convolutions then carry biases); without BatchNorm the head is a plain 1×1 convolution with a bias,
 so the reward's scale is learned rather than re-standardised per batch.
 
+``kernels="1x1"`` (a constructor option, default ``"paper"``) makes every convolution 1×1 while keeping the
+layout: each cell's prepool and skip features then read that cell only, and the trunk still sees the 2×2-pooled
+map (max pool, bilinear ×2), so the receptive field shrinks from ≥ 7×7 to the trunk's ≈ 4×4 footprint.
+
 The paper preset uses the reference widths ``p = (64, 32)``, ``s = (32, 16)``, ``t = (32, 32)``;
 the ``lab`` preset halves them. The reference's "ReLU, then BN, ReLU" order in the trunk is kept.
 The reward has no action dependence.
@@ -29,7 +33,10 @@ from torch import Tensor, nn
 
 from creste_lab.reward.config import MsfcnConfig
 
-__all__ = ["ConvLayer", "MultiScaleFCN"]
+__all__ = ["ConvLayer", "KERNELS", "MultiScaleFCN"]
+
+KERNELS: dict[str, tuple[int, int]] = {"paper": (5, 3), "1x1": (1, 1)}
+"""Kernel sets of :class:`MultiScaleFCN`: (first prepool conv, the other spatial convs); the 1×1 convs stay 1×1."""
 
 
 def _norm(kind: str, channels: int) -> nn.Module:
@@ -65,16 +72,21 @@ class MultiScaleFCN(nn.Module):
         torch.Size([2, 8, 16])
     """
 
-    def __init__(self, in_channels: int, config: MsfcnConfig | None = None) -> None:
+    def __init__(self, in_channels: int, config: MsfcnConfig | None = None, *, kernels: str = "paper") -> None:
         """Build the network.
 
         Args:
             in_channels: C, channels of the structured BEV input.
             config: widths and output head; None uses the paper's table.
+            kernels: ``"paper"`` (5, 3 prepool; 3, 1 skip; 3, 1 trunk) or ``"1x1"`` (every convolution 1×1,
+                same layout and widths; the module docstring says what it still sees).
         """
         super().__init__()
         if in_channels < 1:
             raise ValueError(f"MultiScaleFCN: in_channels must be >= 1, got {in_channels}")
+        if kernels not in KERNELS:
+            raise ValueError(f"MultiScaleFCN: kernels must be one of {tuple(KERNELS)}, got {kernels!r}")
+        k5, k3 = KERNELS[kernels]
         cfg = config or MsfcnConfig()
         self.in_channels = in_channels
         self.config = cfg
@@ -83,11 +95,12 @@ class MultiScaleFCN(nn.Module):
         t0, t1 = cfg.trunk
         n = cfg.norm
         bias = n == "none"
-        self.prepool = nn.Sequential(ConvLayer(in_channels, p0, 5, n), ConvLayer(p0, p1, 3, n))
-        self.skip = nn.Sequential(ConvLayer(p1, s0, 3, n), ConvLayer(s0, s1, 1, n))
+        self.kernels = kernels
+        self.prepool = nn.Sequential(ConvLayer(in_channels, p0, k5, n), ConvLayer(p0, p1, k3, n))
+        self.skip = nn.Sequential(ConvLayer(p1, s0, k3, n), ConvLayer(s0, s1, 1, n))
         self.trunk = nn.Sequential(
             nn.MaxPool2d(2),
-            nn.Conv2d(p1, t0, 3, padding=1, bias=bias), nn.ReLU(), _norm(n, t0), nn.ReLU(),
+            nn.Conv2d(p1, t0, k3, padding=k3 // 2, bias=bias), nn.ReLU(), _norm(n, t0), nn.ReLU(),
             nn.Conv2d(t0, t1, 1, bias=bias), nn.ReLU(), _norm(n, t1), nn.ReLU(),
         )  # fmt: skip
         if n == "batch":  # the reference: BN on the one-channel reward itself
