@@ -1,19 +1,24 @@
 """Benchmark: Objectworld, the standard deep MaxEnt IRL benchmark, with the project's MS-FCN and IRL loss.
 
-Run ``python benchmarks/bench_objectworld.py [--demos 32 128] [--seeds 3] [--iters 200] [--threads 1]``.
+Run ``python benchmarks/bench_objectworld.py [--demos 32 128] [--seeds 3] [--iters 200] [--threads 1] [--rows ...]``.
 For each number of demonstrations N and seed it builds one 32×32 Objectworld (50 objects, 2 colours, noise 0.3,
 γ = 0.9; :mod:`creste_lab.reward.objectworld`), samples 128 expert trajectories of 8 states (N = 32 uses the
 first 32 of them), a second random world for transfer, and trains:
 
-- ``msfcn``: :class:`~creste_lab.reward.msfcn.MultiScaleFCN` (widths 8/8, 8/4, 8/8, linear head, no norm) on the
-  clipped continuous distance features with input noise 0.1, dihedral augmentation, reward prior λ = 0.1, exact
-  finite-horizon MaxEnt visitation (the defaults of :class:`~creste_lab.reward.objectworld.ObjectworldTrainConfig`);
-- ``msfcn-bn``: the same with ``norm="batch"``;
-- ``msfcn-stat``: as ``msfcn`` with the toolkit's stationary γ-discounted soft policy (``--no-stat`` skips it);
-- ``pointwise``: a width-one FCN (1×1 convolutions, Wulfmeier et al.'s Objectworld network), same settings — the
-  reference for what the MaxEnt machinery achieves without the MS-FCN's spatial receptive field;
-- ``linear``: linear MaxEnt on the discrete features ``[d ≤ k]`` (the published linear baseline), same loss;
+- ``msfcn``: :class:`~creste_lab.reward.msfcn.MultiScaleFCN` (widths 8/8, 8/4, 8/8, linear head, no norm, every
+  convolution 1×1) on the clipped continuous distance features with input noise 0.1, dihedral augmentation, the
+  stationary γ-discounted soft policy, AdamW weight decay 1, reward prior λ = 0.01 (the defaults of
+  :class:`~creste_lab.reward.objectworld.ObjectworldTrainConfig`);
+- ``msfcn-paper``: the same with the paper's 5/3 kernels (what the receptive field costs);
+- ``msfcn-prev``: the previous default (paper kernels, exact finite-horizon MaxEnt visitation, no weight decay,
+  prior λ = 0.1);
+- ``pointwise``: a width-one FCN (1×1 convolutions, Wulfmeier et al.'s Objectworld network, no trunk), the
+  ``msfcn`` settings — what the MaxEnt machinery achieves without any spatial context;
+- ``linear``: linear MaxEnt on the discrete features ``[d ≤ k]`` (the published linear baseline), same loss and
+  exact finite-horizon visitation; ``linear-stat``: the same with the stationary soft policy of ``msfcn``;
 - ``zero``: the zero reward (no learning), for scale.
+
+Every row uses the same demonstrations, MDP and loss; ``--rows`` picks a subset (``zero`` is always shown).
 
 It prints train and transfer EVD as mean ± std over the seeds, in the reward units of the brief (r ∈ {−1, 0, 1})
 and ×5 (Levine's toolkit multiplies the reward by ``R_SCALE = 5``; the demonstrations and the learned policies do
@@ -33,7 +38,6 @@ import numpy as np
 import torch
 
 from creste_lab.reward.objectworld import (
-    DEFAULT_MSFCN,
     ObjectworldConfig,
     ObjectworldTrainConfig,
     expected_value_difference,
@@ -58,17 +62,21 @@ def _cpu() -> str:
     return f"{name or 'unknown'} ({os.cpu_count()} logical CPUs, torch threads {torch.get_num_threads()})"
 
 
-def _configs(iters: int, stationary: bool) -> dict[str, ObjectworldTrainConfig]:
+def _configs(iters: int) -> dict[str, ObjectworldTrainConfig]:
     base = ObjectworldTrainConfig(iters=iters)
-    out = {
+    linear = ObjectworldTrainConfig(
+        model="linear", lr=0.05, iters=iters, reward_l2=0.0, weight_decay=0.0, visitation="finite", vi_tol=1e-5
+    )
+    return {
         "msfcn": base,
-        "msfcn-bn": dataclasses.replace(base, msfcn=dataclasses.replace(DEFAULT_MSFCN, norm="batch")),
+        "msfcn-paper": dataclasses.replace(base, kernels="paper"),
+        "msfcn-prev": dataclasses.replace(
+            base, kernels="paper", visitation="finite", vi_tol=1e-5, weight_decay=0.0, reward_l2=0.1
+        ),
+        "pointwise": dataclasses.replace(base, model="pointwise"),
+        "linear": linear,
+        "linear-stat": dataclasses.replace(linear, visitation="stationary", vi_tol=1e-4),
     }
-    if stationary:
-        out["msfcn-stat"] = dataclasses.replace(base, visitation="stationary", vi_tol=1e-4)
-    out["pointwise"] = dataclasses.replace(base, model="pointwise")
-    out["linear"] = ObjectworldTrainConfig(model="linear", lr=0.05, iters=iters, reward_l2=0.0)
-    return out
 
 
 def main() -> None:
@@ -77,11 +85,16 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--iters", type=int, default=200)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--no-stat", action="store_true", help="skip the stationary-policy MS-FCN variant")
+    ap.add_argument("--rows", nargs="+", default=None, help="subset of the rows (default: all)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     wcfg = ObjectworldConfig()
-    configs = _configs(args.iters, not args.no_stat)
+    configs = _configs(args.iters)
+    if args.rows is not None:
+        unknown = sorted(set(args.rows) - set(configs))
+        if unknown:
+            ap.error(f"unknown rows {unknown}; valid: {sorted(configs)}")
+        configs = {k: v for k, v in configs.items() if k in args.rows}
     print(f"CPU: {_cpu()}")
     print(
         f"Objectworld {wcfg.size}x{wcfg.size}, {wcfg.n_objects} objects, C={wcfg.n_colours}, noise {wcfg.noise} "
@@ -110,7 +123,7 @@ def main() -> None:
                 results.setdefault((name, n), []).append(evd)
                 walls.setdefault(name, []).append(fit.wall_s)
                 print(
-                    f"  seed {seed} N={n:4d} {name:10s} train {evd[0]:.2f} transfer {evd[1]:.2f} ({fit.wall_s:.1f} s)",
+                    f"  seed {seed} N={n:4d} {name:11s} train {evd[0]:.2f} transfer {evd[1]:.2f} ({fit.wall_s:.1f} s)",
                     flush=True,
                 )
     total = time.perf_counter() - t_all

@@ -40,23 +40,27 @@ the empirical state counts (mass T) and D the expected T-state visitation of tha
 start distribution d̂_0 (:func:`~creste_lab.reward.tabular.state_visitation`), because ``∂V_0(s)/∂r(s')`` is the
 expected number of visits of s' from s. The loss ``⟨ρ_π − ρ_E, r⟩`` with both normalised to sum 1 (D and μ_E
 as ``policy_visits`` / ``expert_visits``) then has ``∂L/∂r = (D − μ_E)/(T + 10⁻⁵)``: the negative MaxEnt gradient
-up to the positive factor 1/T. This is ``visitation="finite"`` + ``start="empirical"``, the default. With the
+up to the positive factor 1/T. This is ``visitation="finite"`` + ``start="empirical"``. With the
 uniform start, ``D ≥ d_0 = 1/S`` on every cell while μ_E = 0 on the cells no demonstration visits, so the
 objective has no maximiser and those rewards are driven down forever (measured: they diverge).
 ``visitation="stationary"`` is the toolkit practice (Levine / Wulfmeier / ``irl-maxent``): the stationary
 γ-discounted soft policy of soft value iteration with the same T-state visitation; it matches the expert's
-γ = 0.9 planning horizon better but is not the exact gradient of any likelihood. ``"discounted"`` weights step t
-by γ^t in both the expert counts and the visitation.
+γ = 0.9 planning horizon better but is not the exact gradient of any likelihood; it is the default, because it
+recovers and transfers better (below). ``"discounted"`` weights step t by γ^t in both the expert counts and the
+visitation.
 
-The MS-FCN sees a 7×7 (through its pooled trunk, wider) neighbourhood of the distance maps, enough to tell the
-cells of one 32×32 world apart, and overfits it: trained by plain regression on the *true* reward of one world
-(distances / 4, no augmentation), its EVD on a new world is ≈ 4.6 (the zero reward's: ≈ 7). What makes it
-generalise (``docs/objectworld.md`` has the numbers): training on the 8 rotations / reflections of the world at
-once (``augment="dihedral"``: the Objectworld MDP and reward are invariant under them, so every copy is an exact
-Objectworld) and predicting with the symmetrised model; clipped distances (``feature_transform="clip"``,
-``min(d / 4, 1)``: far objects stop identifying cells); fresh input noise every step (``input_noise``); and a
-Gaussian prior ``λ·mean r²`` on the reward (``reward_l2``), without which the rewards of unvisited cells diverge.
-It still transfers worse than a width-one (1×1) network on the same features (``model="pointwise"``).
+Two things limit transfer (``docs/objectworld.md`` has the numbers). (1) The MS-FCN's paper kernels see a ≥ 7×7
+neighbourhood of the distance maps, enough to tell the cells of one 32×32 world apart, and it overfits that world;
+``kernels="1x1"`` (every convolution 1×1, the layout with its pooled trunk kept) removes most of it. (2) The exact
+finite-horizon model explains the expert's γ = 0.9 planning over 8 states only: even with the expert's exact
+visitation (infinite demonstrations) a width-one network reaches EVD ≈ 0.7, by a reward graded within each true
+class, lower far from all objects. The stationary γ-discounted soft policy (the toolkit practice) matches the
+expert's horizon; with it and no reward prior the same infinite-data fit reaches ≈ 0.45. Hence the defaults: 1×1
+kernels, ``visitation="stationary"``, AdamW weight decay 1 and a weak reward prior ``λ·mean r²`` (λ = 0.01) instead
+of λ = 0.1, plus what made the paper-kernel MS-FCN generalise at all: training on the 8 rotations / reflections of
+the world at once (``augment="dihedral"``: the Objectworld MDP and reward are invariant under them, so every copy is
+an exact Objectworld) and predicting with the symmetrised model; clipped distances (``feature_transform="clip"``,
+``min(d / 4, 1)``: far objects stop identifying cells); fresh input noise every step (``input_noise``).
 """
 
 from __future__ import annotations
@@ -74,7 +78,7 @@ from torch import Tensor, nn
 
 from creste_lab.reward.config import MsfcnConfig
 from creste_lab.reward.irl import irl_visitation_loss, smoothness_penalty
-from creste_lab.reward.msfcn import MultiScaleFCN
+from creste_lab.reward.msfcn import KERNELS, MultiScaleFCN
 from creste_lab.reward.tabular import (
     TabularMDP,
     finite_horizon_soft_policy,
@@ -442,21 +446,26 @@ class ObjectworldTrainConfig:
     on the continuous features, a reference) or ``"linear"`` (:class:`LinearReward` on the discrete features)."""
     msfcn: MsfcnConfig = field(default_factory=lambda: DEFAULT_MSFCN)
     """Widths / head / norm of the MS-FCN."""
+    kernels: str = "1x1"
+    """Kernel set of the MS-FCN (:data:`~creste_lab.reward.msfcn.KERNELS`): ``"1x1"`` (every convolution 1×1; the
+    pooled trunk still mixes a ≈ 4×4 neighbourhood) or ``"paper"`` (5/3 kernels, a ≥ 7×7 receptive field, which
+    tells the training world's cells apart and transfers worse; ``docs/objectworld.md``)."""
     iters: int = 200
     """Full-batch Adam steps."""
     lr: float = 1e-2
     """Adam learning rate."""
-    weight_decay: float = 0.0
-    """Decoupled (AdamW) weight decay."""
+    weight_decay: float = 1.0
+    """Decoupled (AdamW) weight decay (each step shrinks the weights by ``lr·weight_decay``); the linear reward
+    and the benchmark's linear row use 0."""
     feature_scale: float = 4.0
     """Scale s (cells) of the continuous features' normalisation."""
     feature_transform: str = "clip"
     """Normalisation of the continuous features (:data:`FEATURE_TRANSFORMS`)."""
-    visitation: str = "finite"
+    visitation: str = "stationary"
     """``"finite"`` (exact MaxEnt: time-varying undiscounted soft policy over T states), ``"stationary"``
     (γ-discounted soft VI policy, T-state visitation) or ``"discounted"`` (as stationary, step t weighted γ^t in
     both the visitation and the expert counts)."""
-    vi_tol: float = 1e-5
+    vi_tol: float = 1e-4
     """Relative stopping tolerance of the (warm-started) soft value iteration of ``"stationary"``/``"discounted"``."""
     start: str = "empirical"
     """Start distribution of the visitation: ``"empirical"`` (the demos' starts; exact gradient) or ``"uniform"``."""
@@ -469,7 +478,7 @@ class ObjectworldTrainConfig:
     input_noise: float = 0.1
     """Standard deviation of fresh Gaussian noise added to the continuous features at every step (networks only, not
     the linear reward; 0: none): blurs the fine neighbourhood patterns by which the MS-FCN can tell cells apart."""
-    reward_l2: float = 0.1
+    reward_l2: float = 0.01
     """Weight λ of a Gaussian prior on the reward, ``λ·mean_s r(s)²`` added to the loss (0: none). It keeps the
     rewards of cells the demonstrations never reach from diverging (module docstring)."""
     smooth_weight: float = 0.0
@@ -488,6 +497,8 @@ class ObjectworldTrainConfig:
             raise ValueError("ObjectworldTrainConfig: need iters >= 0, lr > 0, weight_decay >= 0, feature_scale > 0")
         if self.feature_transform not in FEATURE_TRANSFORMS:
             raise ValueError(f"ObjectworldTrainConfig.feature_transform must be one of {FEATURE_TRANSFORMS}")
+        if self.kernels not in KERNELS:
+            raise ValueError(f"ObjectworldTrainConfig.kernels must be one of {tuple(KERNELS)}, got {self.kernels!r}")
         if self.augment not in ("dihedral", "none"):
             raise ValueError(f"ObjectworldTrainConfig.augment must be 'dihedral' or 'none', got {self.augment!r}")
         if self.reward_l2 < 0 or self.smooth_weight < 0 or self.input_noise < 0:
@@ -613,7 +624,7 @@ def train_objectworld(
         torch.manual_seed(int(rng.integers(0, 2**31 - 1)))
         model: nn.Module
         if cfg.model == "msfcn":
-            model = MultiScaleFCN(x.shape[1], cfg.msfcn)
+            model = MultiScaleFCN(x.shape[1], cfg.msfcn, kernels=cfg.kernels)
         elif cfg.model == "pointwise":
             model = PointwiseReward(x.shape[1])
         else:

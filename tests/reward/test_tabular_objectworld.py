@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 import torch
 
+from creste_lab.reward.config import MsfcnConfig
 from creste_lab.reward.irl import irl_visitation_loss, normalize_visits
+from creste_lab.reward.msfcn import MultiScaleFCN
 from creste_lab.reward.objectworld import (
     Objectworld,
     ObjectworldConfig,
@@ -386,17 +388,40 @@ def test_train_config_validation() -> None:
     with pytest.raises(ValueError):
         ObjectworldTrainConfig(augment="flip")
     with pytest.raises(ValueError):
+        ObjectworldTrainConfig(kernels="3x3")
+    with pytest.raises(ValueError):
         ObjectworldConfig(size=15)
+
+
+def test_msfcn_1x1_kernels_keep_the_layout_and_shrink_the_receptive_field() -> None:
+    """``kernels="1x1"``: every conv 1×1, same parameter names; a cell's reward reads only its 2×2-pooled block and
+    the neighbouring blocks (the trunk's bilinear ×2), never a cell 4 or more rows away; the paper kernels do."""
+    cfg = MsfcnConfig(prepool=(8, 8), skip=(8, 4), trunk=(8, 8))
+    torch.manual_seed(0)
+    paper = MultiScaleFCN(4, cfg)
+    torch.manual_seed(0)
+    net = MultiScaleFCN(4, cfg, kernels="1x1")
+    assert list(net.state_dict()) == list(paper.state_dict())
+    assert {m.kernel_size for m in net.modules() if isinstance(m, torch.nn.Conv2d)} == {(1, 1)}
+    with pytest.raises(ValueError, match="kernels"):
+        MultiScaleFCN(4, cfg, kernels="3x3")
+    x = torch.rand(1, 4, 16, 16, dtype=torch.float64, requires_grad=True)
+    for model, reach in ((net.double(), False), (paper.double(), True)):
+        (grad,) = torch.autograd.grad(model(x)[0, 8, 8], x)
+        far = grad[0].abs().sum(0)
+        far[5:12, 5:12] = 0.0  # rows / cols 5-11: within 3 cells of (8, 8)
+        assert (far.max() > 0) == reach
 
 
 @pytest.mark.parametrize("seed", [3, 5])
 def test_msfcn_recovers_reward_better_than_linear_maxent(seed: int) -> None:
-    """Quick recovery (the 32×32 benchmark world, 128 demos, 150 steps instead of 200; ≈ 9 s per seed on one core).
+    """Quick recovery (the 32×32 benchmark world, 128 demos, 150 steps instead of 200; ≈ 12 s per seed on one core).
 
-    On the training world, the MS-FCN's EVD is well below linear MaxEnt's on the same demonstrations (over seeds
-    0–7 of this setting the ratio was 0.41–0.88, all eight better; seeds 3 and 5 are typical, 0.46 and 0.59), and
-    far below the zero reward's on both the training and a new transfer world (ratio ≤ 0.22 over the eight seeds).
-    Transfer against linear is not asserted: the MS-FCN wins there in 6 of the 8 seeds only (docs/objectworld.md).
+    The MS-FCN (the defaults: 1×1 kernels, stationary soft policy, weight decay) against linear MaxEnt (exact
+    finite-horizon visitation, the benchmark's linear row) on the same demonstrations: on the training world the
+    MS-FCN's EVD is well below linear's, and far below the zero reward's on both the training and a new transfer
+    world. Measured: seed 3 train 0.50 vs linear 1.33 (ratio 0.37), transfer 0.61, zero 6.06 / 6.99; seed 5 train
+    0.41 vs 1.10 (0.38), transfer 0.25, zero 7.48 / 7.19.
     """
     torch.set_num_threads(1)
     cfg = ObjectworldConfig()
@@ -404,7 +429,9 @@ def test_msfcn_recovers_reward_better_than_linear_maxent(seed: int) -> None:
     transfer = make_objectworld(cfg, np.random.default_rng([seed, 2]))
     demos = sample_demonstrations(world, 128, np.random.default_rng([seed, 1]))
     net = train_objectworld(world, demos, ObjectworldTrainConfig(iters=150), rng=np.random.default_rng([seed, 3]))
-    lin_cfg = ObjectworldTrainConfig(model="linear", lr=0.05, iters=150, reward_l2=0.0)
+    lin_cfg = ObjectworldTrainConfig(
+        model="linear", lr=0.05, iters=150, reward_l2=0.0, weight_decay=0.0, visitation="finite", vi_tol=1e-5
+    )
     lin = train_objectworld(world, demos, lin_cfg, rng=np.random.default_rng([seed, 3]))
     zero = np.zeros((cfg.size, cfg.size))
     evd = {
