@@ -6,6 +6,9 @@ file system), is flushed and ``fsync``-ed, and only then renamed over the destin
 :func:`os.replace`, which POSIX and Windows both guarantee to be atomic. On any exception —
 including ``KeyboardInterrupt`` — the temporary file is deleted and the destination is untouched.
 
+:func:`created_dir_cleanup` is the folder-level counterpart for commands: a command that fails
+removes the output folder it created, so a failed run leaves nothing behind.
+
 A process that is killed outright (``SIGKILL``, power loss) between the write and the rename runs
 no clean-up code, so its temporary file stays behind. Such files are hidden (leading dot) and end
 in ``.tmp``, no reader in ``creste_lab`` matches them, and :func:`remove_stale_temps` deletes them.
@@ -26,10 +29,11 @@ import json
 import logging
 import os
 import re
+import shutil
 import stat
 import tempfile
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
@@ -44,6 +48,7 @@ __all__ = [
     "atomic_save_npy",
     "atomic_save_npz",
     "atomic_save_json",
+    "created_dir_cleanup",
     "is_temp_file",
     "remove_stale_temps",
     "file_sha256",
@@ -251,6 +256,82 @@ def atomic_save_json(path: str | os.PathLike[str], obj: Mapping[str, Any] | list
     """
     text = json.dumps(obj, indent=indent, sort_keys=True, allow_nan=False, default=_json_default, ensure_ascii=False)
     return atomic_write_text(path, text + "\n")
+
+
+def _failed(exc: BaseException) -> bool:
+    """Whether an exception leaving a command means the command failed (``SystemExit(0)`` is a success)."""
+    if isinstance(exc, SystemExit):
+        return exc.code not in (None, 0)
+    return True
+
+
+@contextmanager
+def created_dir_cleanup(path: str | os.PathLike[str], *, keep_if_any: Sequence[str] = ()) -> Iterator[Path]:
+    """Remove the folder ``path`` again if the ``with`` block fails and the folder did not exist before it.
+
+    On entry the context records whether ``path`` exists and which of its parents are missing. If the
+    block raises (any exception, ``KeyboardInterrupt``, or ``SystemExit`` with a non-zero code) and
+    ``path`` did not exist on entry, everything under it was written by the block: ``path`` is
+    removed, then the parents the block created, each only if it is empty. A folder (or file) that
+    existed on entry is never touched, whatever the block wrote into it.
+
+    Resumable commands pass ``keep_if_any``: if a file under ``path`` matches one of these glob
+    patterns (relative to ``path``, e.g. ``"checkpoints/*.json"``), the folder is kept so that a rerun
+    resumes from it.
+
+    Args:
+        path: the output folder a command is about to create (it may not exist yet).
+        keep_if_any: glob patterns of finished, resumable work that must survive a failure.
+
+    Yields:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        Whatever the ``with`` block raises, unchanged, after the clean-up.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> out = pathlib.Path(tempfile.mkdtemp()) / "run"
+        >>> try:
+        ...     with created_dir_cleanup(out):
+        ...         out.mkdir()
+        ...         raise ValueError("bad option")
+        ... except ValueError:
+        ...     pass
+        >>> out.exists()
+        False
+    """
+    dest = Path(path)
+    existed = os.path.lexists(dest)
+    missing_parents: list[Path] = []
+    parent = dest.absolute().parent
+    while not os.path.lexists(parent) and parent != parent.parent:
+        missing_parents.append(parent)  # deepest first
+        parent = parent.parent
+    try:
+        yield dest
+    except BaseException as exc:
+        if not existed and _failed(exc):
+            _remove_created(dest, missing_parents, keep_if_any)
+        raise
+
+
+def _remove_created(dest: Path, missing_parents: list[Path], keep_if_any: Sequence[str]) -> None:
+    """The clean-up of :func:`created_dir_cleanup`; never raises (the block's own error matters more)."""
+    try:
+        if dest.is_dir() and not dest.is_symlink():
+            kept = next((p for pattern in keep_if_any for p in dest.glob(pattern) if p.is_file()), None)
+            if kept is not None:
+                logger.info("kept %s after the failure: it holds resumable work (%s); rerun to continue", dest, kept)
+                return
+            shutil.rmtree(dest)
+            logger.debug("removed %s, created by the run that failed", dest)
+        elif os.path.lexists(dest):
+            dest.unlink()
+        for p in missing_parents:
+            p.rmdir()  # only empty folders; stops at the first that holds something else
+    except OSError:
+        pass
 
 
 def is_temp_file(path: str | os.PathLike[str]) -> bool:

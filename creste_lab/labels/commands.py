@@ -24,11 +24,14 @@ def labels(
 
     Resumable: keyframes whose label file exists are skipped, so a killed run restarted with the same
     arguments finishes with the same files as an uninterrupted one. Every file is written atomically.
+    A run that fails before it has written any per-keyframe file removes the output folder it created
+    (an unsharded run only: shards share their folder, so none of them owns it).
 
     Args:
         root: CODa-layout dataset folder (e.g. ``data_samples``).
         preset: pipeline preset (``lab`` or ``paper``): the camera, the BEV grid and the label windows.
-        out: label folder; default ``{root}/creste_labels/{preset}``.
+        out: label folder; default ``{root}/creste_labels/{preset}``, or ``creste_lab_outputs/labels/{preset}``
+            when ``root`` is the bundled sample (:func:`~creste_lab.labels.writer.default_label_dir`).
         shard: ``i/n``: process the i-th of n contiguous blocks of keyframes (e.g. ``0/4`` … ``3/4``).
         sequences: only these sequences (default: all).
         limit: at most this many keyframes per sequence.
@@ -44,9 +47,15 @@ def labels(
             corrupt intermediate, or an output folder made with another configuration.
         CorruptCacheError: the cached teacher weights do not match their sha256.
     """
-    from creste_lab.labels.writer import write_labels
+    from contextlib import nullcontext
 
-    path = write_labels(root, preset=preset, out=out, shard=shard, sequences=list(sequences) or None, limit=limit,
-                        teacher_checkpoint=teacher_checkpoint, progress=progress)  # fmt: skip
+    from creste_lab.data.atomic import created_dir_cleanup
+    from creste_lab.labels.writer import default_label_dir, parse_shard, write_labels
+
+    out = Path(out) if out is not None else default_label_dir(root, preset)
+    sharded = parse_shard(shard)[1] > 1
+    with nullcontext() if sharded else created_dir_cleanup(out, keep_if_any=("*/labels/*.npz", "*/image/*.npz")):
+        path = write_labels(root, preset=preset, out=out, shard=shard, sequences=list(sequences) or None, limit=limit,
+                            teacher_checkpoint=teacher_checkpoint, progress=progress)  # fmt: skip
     log.info("labels written to %s", path)
     return path

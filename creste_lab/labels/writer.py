@@ -1,6 +1,7 @@
 """Write a label set per keyframe next to a CODa-layout dataset: resumable, atomic, shardable.
 
-Layout under ``{out}`` (default ``{dataset root}/creste_labels/{preset}``)::
+Layout under ``{out}`` (default :func:`default_label_dir`: ``{dataset root}/creste_labels/{preset}``, or
+``creste_lab_outputs/labels/{preset}`` for the bundled sample, which is never written into)::
 
     config.json                     the LabelConfig, preset, grid and teacher that made the labels
     teacher_pca.safetensors         the PCA basis: mean (C,), components (K, C), explained_variance (K,)
@@ -41,6 +42,7 @@ from creste_lab.config import PipelineConfig, get_preset
 from creste_lab.data.atomic import atomic_write_bytes
 from creste_lab.data.coda import CodaDataset
 from creste_lab.data.npz import load_npz, npz_bytes
+from creste_lab.data.samples import OUTPUTS_ROOT, is_sample_root
 from creste_lab.labels.pipeline import (
     ImageLabels,
     LabelConfig,
@@ -53,7 +55,7 @@ from creste_lab.labels.pipeline import (
 from creste_lab.labels.teacher import DinoTeacher, PcaBasis, fit_pca, load_teacher
 from creste_lab.types import SensorFrame
 
-__all__ = ["LABEL_KEYS", "LabelLayout", "keyframes", "parse_shard", "write_labels"]
+__all__ = ["LABEL_KEYS", "LabelLayout", "default_label_dir", "keyframes", "parse_shard", "write_labels"]
 
 log = logging.getLogger(__name__)
 
@@ -93,6 +95,20 @@ class LabelLayout:
     def labels(self, seq: str, frame: int) -> Path:
         """Label set of a keyframe."""
         return self.root / seq / "labels" / f"{frame}.npz"
+
+
+def default_label_dir(root: str | Path, preset: str) -> Path:
+    """The label folder of a dataset when none is given.
+
+    ``{root}/creste_labels/{preset}``, beside the data it labels; for the bundled sample (see
+    :func:`~creste_lab.data.samples.is_sample_root`) ``creste_lab_outputs/labels/{preset}`` in the
+    working directory instead, so the shipped sample stays as shipped.
+
+    Example:
+        >>> default_label_dir("/data/coda", "paper").as_posix()
+        '/data/coda/creste_labels/paper'
+    """
+    return OUTPUTS_ROOT / "labels" / preset if is_sample_root(root) else Path(root) / "creste_labels" / preset
 
 
 def parse_shard(shard: str | tuple[int, int]) -> tuple[int, int]:
@@ -214,7 +230,8 @@ def write_labels(
     Args:
         root: CODa-layout dataset root.
         preset: pipeline preset (grid, camera); also selects :func:`label_config` unless ``cfg`` is given.
-        out: label folder (default ``{root}/creste_labels/{preset}``).
+        out: label folder (default :func:`default_label_dir`: ``{root}/creste_labels/{preset}``, or
+            ``creste_lab_outputs/labels/{preset}`` for the bundled sample).
         shard: ``"i/n"``: process the i-th of n contiguous blocks of keyframes.
         sequences: restrict to these sequences (default all).
         limit: at most this many keyframes per sequence (the first ones).
@@ -233,7 +250,7 @@ def write_labels(
     pcfg = get_preset(preset)
     cfg = cfg or label_config(pcfg)
     ds = CodaDataset(root)
-    layout = LabelLayout(Path(out) if out is not None else Path(root) / "creste_labels" / preset)
+    layout = LabelLayout(Path(out) if out is not None else default_label_dir(root, preset))
     seqs = list(sequences) if sequences is not None else ds.sequences()
     if not seqs:
         raise LabelError(f"{root}: no sequences found (need 2d_rect/ and 3d_raw/ folders)")

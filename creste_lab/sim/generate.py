@@ -238,8 +238,8 @@ def generate_sequence(spec: GenerateSpec, out_root: str | Path, *, progress: boo
     Files are written atomically; the manifest is written last, so a folder with a manifest is complete.
     """
     root = Path(out_root)
+    drive = plan_drive(spec)  # validates the area and the route before anything is created on disk
     root.mkdir(parents=True, exist_ok=True)
-    drive = plan_drive(spec)
     cfg, world, seq = drive.config, drive.world, spec.sequence
     writer = CodaWriter(root)
     calib = drive.calibration()

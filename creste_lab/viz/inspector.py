@@ -29,12 +29,13 @@ import numpy as np
 
 from creste_lab.config import get_preset
 from creste_lab.data.coda import CodaDataset
+from creste_lab.data.samples import OUTPUTS_ROOT, is_sample_root
 from creste_lab.geometry import BevGrid, rot_to_quat, se3_inverse, transform_points
 from creste_lab.viz.drawing import CounterfactualDraft, DrawingError, append_trajectory, save_drawn_counterfactual
 from creste_lab.viz.mpl import terrain_to_rgb
 from creste_lab.viz.scene import add_camera, add_lidar, add_path, height_colors, make_server
 
-__all__ = ["Inspector", "add_bev_image", "BevProvider"]
+__all__ = ["Inspector", "default_store_root", "add_bev_image", "BevProvider"]
 
 log = logging.getLogger(__name__)
 
@@ -57,13 +58,26 @@ def add_bev_image(scene, name: str, rgb: np.ndarray, grid: BevGrid, T_world_ego:
                            format="png", wxyz=rot_to_quat(R), position=pos)  # fmt: skip
 
 
+def default_store_root(data_root: str | Path) -> Path:
+    """The annotation store of a dataset when none is given: beside it, or under ``creste_lab_outputs`` for the sample.
+
+    Example:
+        >>> default_store_root("/data/coda").as_posix()
+        '/data/coda/counterfactuals'
+    """
+    if is_sample_root(data_root):
+        return OUTPUTS_ROOT / "view" / "counterfactuals"
+    return Path(data_root) / "counterfactuals"
+
+
 class Inspector:
     """A viser app over one sequence of a CODa-layout folder.
 
     Args:
         data_root: the dataset folder (e.g. ``data_samples``).
         sequence: sequence name (default: the first).
-        store_root: annotation store folder (default ``{data_root}/counterfactuals``).
+        store_root: annotation store folder (default :func:`default_store_root`: ``{data_root}/counterfactuals``,
+            or ``creste_lab_outputs/view/counterfactuals`` for the bundled sample, which is never written into).
         preset: BEV preset (default: the sequence's ``meta`` preset, else ``lab``).
         port: TCP port on 127.0.0.1 (0 = any free port).
         layers: extra BEV layers, name → provider.
@@ -92,7 +106,7 @@ class Inspector:
         self.grid = self.cfg.bev.grid
         self.traj = self.ds.poses(self.sequence)
         self.horizon = horizon
-        self.store = AnnotationStore(Path(store_root) if store_root is not None else self.root / "counterfactuals")
+        self.store = AnnotationStore(Path(store_root) if store_root is not None else default_store_root(self.root))
         self.annotator = annotator
         self._retrain = retrain
         self.gt = None
