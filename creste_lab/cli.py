@@ -5,7 +5,7 @@
     creste-lab sim verify DIR                   regenerate DIR from its manifest and compare bytes
     creste-lab sim areas                        list the map areas
     creste-lab view [--data DIR]                the viser inspector: layers, slider, counterfactual drawing
-    creste-lab labels [--root DIR]              label every keyframe (depth, DINOv2 targets, instances, elevation)
+    creste-lab labels [DIR]                     label every keyframe (depth, DINOv2 targets, instances, elevation)
     creste-lab evaluate [--out-dir DIR]         closed-loop missions: Table I (areas) and Table III (long mission)
     creste-lab train-encoder --data D --out O   RGB-D encoder, lift-splat, BEV heads (stages 1-2; torchrun-ready)
     creste-lab train-reward [--annotations D]   MS-FCN reward by (counterfactual) MaxEnt IRL
@@ -14,14 +14,25 @@
     creste-lab eval-reward --checkpoint DIR     expert match, ranking accuracy, regret on held-out areas
     creste-lab run [--source coda|bag|live]     the deployed chain per frame: cost maps, arcs, commands, latency
     creste-lab train-runtime-weights            the runtime reward on the encoder's output (the shipped lab weights)
+
+A command that fails prints one line, ``creste-lab COMMAND: error: MESSAGE``, to stderr and exits with
+status 1 (Ctrl-C: status 130); the output folder it created is removed again (resumable commands keep
+their finished work, and a folder that existed before is never touched). ``--debug``, anywhere on the
+command line, or ``CRESTE_LAB_DEBUG=1`` lets the exception through with its traceback instead.
+Default outputs go under ``creste_lab_outputs/`` in the working directory, never into ``data_samples/``.
 """
 
 from __future__ import annotations
 
+import functools
+import inspect
 import logging
+import os
 import sys
+from collections.abc import Callable
+from contextlib import nullcontext
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any, NamedTuple
 
 import tyro
 
@@ -63,7 +74,7 @@ def view(
         data: A CODa-layout folder (default: the bundled sample).
         sequence: Sequence name (default: the first).
         port: Port on 127.0.0.1.
-        store: Annotation store folder (default: DATA/counterfactuals).
+        store: Annotation store (default: DATA/counterfactuals; the sample's: creste_lab_outputs/view/counterfactuals).
         annotator: Name recorded with your labels.
     """
     import time
@@ -81,6 +92,7 @@ def view(
 
 
 def labels(
+    data: Annotated[Path | None, tyro.conf.Positional, tyro.conf.arg(metavar="DIR")] = None,
     root: Path | None = None,
     preset: str = "lab",
     out: Path | None = None,
@@ -92,9 +104,10 @@ def labels(
     """Generate the label set of every keyframe (dense depth, DINOv2 PCA targets, instances, elevation); resumable.
 
     Args:
+        data: A CODa-layout folder, the same as --root (default: the bundled sample).
         root: A CODa-layout folder (default: the bundled sample).
         preset: BEV/camera preset ('lab' or 'paper').
-        out: Output folder (default: ROOT/creste_labels/PRESET).
+        out: Output folder (default: ROOT/creste_labels/PRESET; the sample's: creste_lab_outputs/labels/PRESET).
         shard: 'i/n' — this process labels every n-th keyframe starting at i.
         sequences: Only these sequences (default: all).
         limit: At most this many keyframes (quick runs).
@@ -103,7 +116,9 @@ def labels(
     from creste_lab.data.samples import sample_root
     from creste_lab.labels.commands import labels as run
 
-    path = run(root or sample_root(), preset=preset, out=out, shard=shard, sequences=sequences, limit=limit,
+    if data is not None and root is not None and data != root:
+        raise ValueError(f"two dataset folders given, {data} and --root {root}; give one")
+    path = run(data or root or sample_root(), preset=preset, out=out, shard=shard, sequences=sequences, limit=limit,
                teacher_checkpoint=teacher_checkpoint)  # fmt: skip
     print(f"labels: {path}")
 
@@ -168,35 +183,97 @@ def sim_areas() -> None:
         print(f"{name:>16}  {a.split:8}  centre {a.centre_lon_deg:.5f}, {a.centre_lat_deg:.5f}  {a.size_m:.0f} m")
 
 
-# Subcommand → (module, function). Only the chosen command's module is imported (torch is slow to import).
-COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("creste_lab.cli", "demo"),
-    "view": ("creste_lab.cli", "view"),
-    "labels": ("creste_lab.cli", "labels"),
-    "evaluate": ("creste_lab.eval.commands", "evaluate"),
-    "train-encoder": ("creste_lab.encoder.commands", "train_encoder"),
-    "train-reward": ("creste_lab.reward.commands", "train_reward"),
-    "counterfactuals": ("creste_lab.reward.commands", "counterfactuals"),
-    "active-learning": ("creste_lab.reward.commands", "active_learning"),
-    "eval-reward": ("creste_lab.reward.commands", "eval_reward"),
-    "run": ("creste_lab.runtime.commands", "run"),
-    "train-runtime-weights": ("creste_lab.runtime.commands", "train_runtime_weights"),
-    "sim generate": ("creste_lab.cli", "sim_generate"),
-    "sim verify": ("creste_lab.cli", "sim_verify"),
-    "sim areas": ("creste_lab.cli", "sim_areas"),
+class Command(NamedTuple):
+    """Where a subcommand lives, and which of its parameters is the output folder it creates."""
+
+    module: str
+    func: str
+    output: str | None = None
+    """Parameter holding the output folder: a failed run removes it again if the run created it."""
+    keep_if_any: tuple[str, ...] = ()
+    """Glob patterns (under the output folder) of resumable work that a failed run keeps."""
+
+
+# Only the chosen command's module is imported (torch is slow to import). `labels` cleans up after
+# itself (its default folder depends on the dataset); `view`'s store holds hand-drawn labels and is
+# never removed.
+_RESUMABLE_REWARD = ("train_state.pt", "reward.json", "**/train_state.pt", "**/reward.json")
+_RESUMABLE_ACTIVE = _RESUMABLE_REWARD + ("annotations/*/*.json",)
+COMMANDS: dict[str, Command] = {
+    "demo": Command("creste_lab.cli", "demo", "out"),
+    "view": Command("creste_lab.cli", "view"),
+    "labels": Command("creste_lab.cli", "labels"),
+    "evaluate": Command("creste_lab.eval.commands", "evaluate", "out_dir"),
+    "train-encoder": Command("creste_lab.encoder.commands", "train_encoder", "out", ("checkpoints/*.json",)),
+    "train-reward": Command("creste_lab.reward.commands", "train_reward", "out", _RESUMABLE_REWARD),
+    "counterfactuals": Command("creste_lab.reward.commands", "counterfactuals", "out", ("*/*.json",)),
+    "active-learning": Command("creste_lab.reward.commands", "active_learning", "out", _RESUMABLE_ACTIVE),
+    "eval-reward": Command("creste_lab.reward.commands", "eval_reward"),
+    "run": Command("creste_lab.runtime.commands", "run", "out"),
+    "train-runtime-weights": Command("creste_lab.runtime.commands", "train_runtime_weights", "out", _RESUMABLE_REWARD),
+    "sim generate": Command("creste_lab.cli", "sim_generate", "out"),
+    "sim verify": Command("creste_lab.cli", "sim_verify"),
+    "sim areas": Command("creste_lab.cli", "sim_areas"),
 }
 
 
 def _usage() -> str:
-    return __doc__ + "\nSubcommands: " + ", ".join(COMMANDS) + "\n`creste-lab COMMAND --help` describes each.\n"
+    return (__doc__ + "\nSubcommands: " + ", ".join(COMMANDS)
+            + "\n`creste-lab COMMAND --help` describes each; `--debug` shows tracebacks.\n")  # fmt: skip
+
+
+def _with_output_cleanup(func: Callable[..., Any], cmd: Command) -> Callable[..., Any]:
+    """``func`` run inside :func:`~creste_lab.data.atomic.created_dir_cleanup` of its output folder.
+
+    tyro reads the signature and docstring through ``functools.wraps``, so ``--help`` is unchanged.
+    Under ``torchrun`` only rank 0 cleans up: the other ranks write nothing and own no folder.
+    """
+    if cmd.output is None or os.environ.get("RANK", "0") != "0":
+        return func
+
+    @functools.wraps(func)
+    def run(*args: Any, **kwargs: Any) -> Any:
+        from creste_lab.data.atomic import created_dir_cleanup
+
+        bound = inspect.signature(func).bind(*args, **kwargs)
+        bound.apply_defaults()
+        out = bound.arguments.get(cmd.output)
+        with nullcontext() if out is None else created_dir_cleanup(out, keep_if_any=cmd.keep_if_any):
+            return func(*args, **kwargs)
+
+    return run
+
+
+def _one_line(exc: BaseException) -> str:
+    """The exception's message on one line; the type is named where the message alone would not say what failed."""
+    msg = " ".join(str(exc).split())
+    expected = isinstance(exc, (ValueError, OSError)) or type(exc).__module__.startswith("creste_lab")
+    if expected and msg:
+        return msg
+    return f"{type(exc).__name__}{': ' + msg if msg else ''} (--debug shows the traceback)"
+
+
+def _debug_requested(args: list[str]) -> bool:
+    return "--debug" in args or os.environ.get("CRESTE_LAB_DEBUG", "").strip().lower() in ("1", "true", "yes", "on")
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Entry point of the ``creste-lab`` console script."""
+    """Entry point of the ``creste-lab`` console script.
+
+    Args:
+        argv: the arguments after the program name (default: ``sys.argv[1:]``).
+
+    Raises:
+        SystemExit: 0 after ``--help``; 2 for an unknown command or bad options (tyro's message);
+            1 when the command fails, after printing ``creste-lab COMMAND: error: MESSAGE`` to stderr;
+            130 on Ctrl-C.
+    """
     import importlib
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     args = sys.argv[1:] if argv is None else list(argv)
+    debug = _debug_requested(args)
+    args = [a for a in args if a != "--debug"]
     if not args or args[0] in ("-h", "--help"):
         print(_usage())
         raise SystemExit(0 if args else 2)
@@ -204,10 +281,26 @@ def main(argv: list[str] | None = None) -> None:
     if name == "sim" and rest and not rest[0].startswith("-"):
         name, rest = f"sim {rest[0]}", rest[1:]
     if name not in COMMANDS:
-        print(f"creste-lab: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        subs = [c.split()[1] for c in COMMANDS if c.startswith("sim ")]
+        what = f"sim needs one of {', '.join(subs)}" if name.split()[0] == "sim" else f"unknown command {name!r}"
+        print(f"creste-lab: {what}\n\n{_usage()}", file=sys.stderr)
         raise SystemExit(2)
-    module, func = COMMANDS[name]
-    tyro.cli(getattr(importlib.import_module(module), func), args=rest, prog=f"creste-lab {name}")
+    cmd = COMMANDS[name]
+    try:
+        func = _with_output_cleanup(getattr(importlib.import_module(cmd.module), cmd.func), cmd)
+        tyro.cli(func, args=rest, prog=f"creste-lab {name}")
+    except SystemExit:
+        raise  # tyro's --help and usage errors, and commands that set their own status
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print(f"creste-lab {name}: interrupted", file=sys.stderr)
+        raise SystemExit(130) from None
+    except Exception as e:
+        if debug:
+            raise
+        print(f"creste-lab {name}: error: {_one_line(e)}", file=sys.stderr)
+        raise SystemExit(1) from None
 
 
 if __name__ == "__main__":
