@@ -67,6 +67,8 @@ def main() -> None:
     ap.add_argument("--heldout-windows", type=int, default=300)
     ap.add_argument("--epochs", type=int, default=None, help="Phase I and III epochs (default: the preset's)")
     ap.add_argument("--select", type=int, default=None, help="Phase II windows (default: the preset's)")
+    ap.add_argument("--select-hausdorff", type=float, default=None,
+                    help="Phase II annotates windows whose plan strays farther than this, metres (default: the preset's)")
     ap.add_argument("--cf-expert-margin", type=int, default=None,
                     help="leave the cells within this many cells of the expert out of the rejected rasters (default: the preset's)")
     ap.add_argument("--phase3-init", choices=("scratch", "warm"), default=None,
@@ -87,6 +89,8 @@ def main() -> None:
         active = dataclasses.replace(active, phase1_epochs=args.epochs, phase3_epochs=args.epochs)
     if args.select is not None:
         active = dataclasses.replace(active, max_selected=args.select)
+    if args.select_hausdorff is not None:
+        active = dataclasses.replace(active, select_hausdorff_m=args.select_hausdorff)
     if args.phase3_alpha is not None:
         active = dataclasses.replace(active, phase3_alpha=args.phase3_alpha)
     if args.phase3_init is not None:

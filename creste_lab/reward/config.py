@@ -345,14 +345,17 @@ REWARD_PRESETS: dict[str, RewardConfig] = {
         irl=IrlConfig(epochs=4, lr=2e-3),
         demos=DemoConfig(routes_per_area=25),
         counterfactuals=CounterfactualConfig(offset_mean_m=2.0, offset_std_m=1.0),
-        active=ActiveConfig(phase1_epochs=4, phase3_epochs=4, max_selected=400, reason_weights=(("costly", 0.25),)),
+        active=ActiveConfig(phase1_epochs=4, phase3_epochs=4, select_hausdorff_m=0.0, max_selected=400,
+                            reason_weights=(("costly", 0.25),)),
     ),
 }
 """Reward settings per pipeline preset: ``paper`` = the paper's table, ``lab`` = narrower, 25 expert routes per
 training area (about 5,000 windows over the four training areas) for 4 epochs per phase, with wider
 counterfactuals (control points pushed by N(±2 m, 1 m), so they cross the curb into the road; the paper's
 N(±1 m, 0.5 m) mostly stays on the sidewalk and its grass verge), costly detours weighted 0.25 against road and
-lethal mistakes, and up to 400 windows annotated per round (measured in ``docs/reward.md``)."""
+lethal mistakes, and the 400 windows whose plan strays farthest annotated per round (not only those straying
+more than 1 m, which were 38–54 of ~820 and too few for Phase III to see the road in every run; measured in
+``docs/reward.md`` §3)."""
 
 
 def get_reward_preset(name: str, *, quick: bool | None = None) -> RewardConfig:
