@@ -1,0 +1,123 @@
+"""Phase III alone, on the cached Phase I windows and labels of ``reward_heldout.py``: one change at a time.
+
+Run ``python benchmarks/reward_heldout.py --epochs 4 --routes-per-area 4 --select-hausdorff 1.0`` first (it leaves
+``--work/seed{S}/{phase1,annotations}``), then for example::
+
+    python benchmarks/reward_phase3_variants.py --seed 1 --init 11 --out s1_init11.json      # another initialisation
+    python benchmarks/reward_phase3_variants.py --seed 1 --repeat 8 --out s1_r8.json         # labelled windows 8x
+    python benchmarks/reward_phase3_variants.py --seed 1 --costly 0 --out s1_c0.json         # costly detours weigh 0
+    python benchmarks/reward_phase3_variants.py --seed 1 --offset-per-m 0.4 --store S1_CONE --out s1_cone.json
+    python benchmarks/reward_phase3_variants.py --seed 1 --select 400 --store S1_400 --out s1_400.json
+
+Each run rebuilds the seed's training windows and the 300 held-out windows exactly as ``reward_heldout.py`` does,
+trains Phase III from scratch (α of the lab preset, 4 epochs, initialisation ``torch.Generator().manual_seed(init)``,
+``init`` = seed by default) and writes the held-out scores of ``reward_heldout.py`` to ``--out``. It also prints
+where the rejected candidates put their weight: the share of ρ_S inside the field of view and, by the first static
+class present in a cell, its share per class. The log of the study is in
+``docs/experiments/2026-12-17-phase3-diagnosis.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from reward_heldout import _score  # benchmarks/ is the script's folder
+
+from creste_lab.config import get_preset
+from creste_lab.reward.active import annotate_windows, counterfactual_visits, select_for_annotation
+from creste_lab.reward.annotations import AnnotationStore
+from creste_lab.reward.bev_inputs import STATIC_CLASSES
+from creste_lab.reward.commands import _heldout_annotations
+from creste_lab.reward.config import get_reward_preset, reward_grid
+from creste_lab.reward.demos import build_demo_set
+from creste_lab.reward.evaluate import rollout_deviation
+from creste_lab.reward.train import load_checkpoint, predict_reward, train_reward_model
+from creste_lab.sim.areas import area_names
+
+
+def _rho_s_shares(visits: torch.Tensor, has: torch.Tensor, features: torch.Tensor, fov: np.ndarray) -> dict:
+    """Share of ρ_S inside the FOV, and per static class (first class present in a cell) of the part inside."""
+    idx = torch.nonzero(has).flatten()
+    v = visits[idx]
+    m = torch.from_numpy(fov).float()
+    inside = (v * m).sum()
+    cls = features[idx, : len(STATIC_CLASSES)].argmax(1)
+    per = {c.name: float((v * m * (cls == k)).sum() / inside) for k, c in enumerate(STATIC_CLASSES)}
+    return {"in_fov": float(inside / v.sum()), "by_class": {k: round(x, 3) for k, x in per.items() if x > 0.005}}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seed", type=int, required=True, help="the reward_heldout.py seed whose windows and labels to use")
+    ap.add_argument("--work", type=Path, default=Path.home() / ".cache" / "creste_lab" / "reward_heldout")
+    ap.add_argument("--init", type=int, default=None, help="initialisation seed of Phase III (default: --seed)")
+    ap.add_argument("--repeat", type=int, default=1, help="draw every window with a counterfactual this many times per epoch")
+    ap.add_argument("--costly", type=float, default=None, help="weight of 'costly' rejections (default: the preset's)")
+    ap.add_argument("--expert-margin", type=int, default=None, help="cf_expert_margin_cells (default: none)")
+    ap.add_argument("--offset-per-m", type=float, default=None,
+                    help="relabel the same windows with candidates of CounterfactualConfig.offset_per_m (needs --store)")
+    ap.add_argument("--select", type=int, default=None,
+                    help="label the N windows whose Phase I plan strays farthest, the seed's labels kept (needs --store)")
+    ap.add_argument("--store", type=Path, default=None, help="annotation store written by --offset-per-m / --select")
+    ap.add_argument("--save", type=Path, default=None, help="write the Phase III checkpoint here")
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args()
+    if (args.offset_per_m is not None or args.select is not None) and args.store is None:
+        ap.error("--offset-per-m and --select write a new annotation store: give --store")
+    torch.set_num_threads(1)
+    cfg = get_reward_preset("lab", quick=False)
+    demos_cfg = dataclasses.replace(cfg.demos, routes_per_area=4)
+    spec = reward_grid(get_preset("lab").bev)
+    t0 = time.perf_counter()
+    held = build_demo_set(area_names("heldout"), spec, demos_cfg, seed=1000, max_windows=300, rng=np.random.default_rng(1000))
+    anns = _heldout_annotations(held, cfg, 0)
+    train = build_demo_set(area_names("train"), spec, demos_cfg, seed=args.seed, rng=np.random.default_rng(args.seed))
+    print(f"{len(train)} training, {len(held)} held-out windows ({time.perf_counter() - t0:.0f} s)", flush=True)
+    seed_dir = args.work / f"seed{args.seed}"
+    store = AnnotationStore(seed_dir / "annotations")
+    if args.select is not None:
+        if not args.store.exists():
+            shutil.copytree(store.root, args.store)
+        phase1 = load_checkpoint(seed_dir / "phase1")
+        dev = rollout_deviation(predict_reward(phase1, train.features), train, cfg.irl)
+        store = AnnotationStore(args.store)
+        n = annotate_windows(train, select_for_annotation(dev, -1.0, args.select), cfg, store,
+                             np.random.default_rng(args.seed + 100))  # fmt: skip
+        print(f"{args.select} windows labelled ({n} new; {int((dev > 1.0).sum())} stray > 1 m)", flush=True)
+    if args.offset_per_m is not None:
+        keys = set(store.keys())
+        idx = np.array([k for k in range(len(train)) if train.key(k) in keys])
+        cf = dataclasses.replace(cfg.counterfactuals, offset_per_m=args.offset_per_m)
+        store = AnnotationStore(args.store)
+        annotate_windows(train, idx, dataclasses.replace(cfg, counterfactuals=cf), store, np.random.default_rng(args.seed))
+    weights = dict(cfg.active.reason_weights)
+    if args.costly is not None:
+        weights["costly"] = args.costly
+    visits, has = counterfactual_visits(train, store, reason_weights=weights, expert_margin_cells=args.expert_margin)
+    shares = _rho_s_shares(visits, has, train.features, spec.fov_mask())
+    print(f"{int(has.sum())} windows with counterfactuals; rho_S in the FOV {shares['in_fov']:.3f}, by class "
+          f"{shares['by_class']}", flush=True)  # fmt: skip
+    if args.repeat > 1:
+        idx = torch.cat([torch.arange(len(train))] + [torch.nonzero(has).flatten()] * (args.repeat - 1))
+        train, visits = train.subset(idx.tolist()), visits[idx]
+    irl3 = dataclasses.replace(cfg.irl, alpha=cfg.active.phase3_alpha, epochs=4)
+    init = args.seed if args.init is None else args.init
+    t = time.perf_counter()
+    res = train_reward_model(train, irl3, cfg.msfcn, generator=torch.Generator().manual_seed(init), cf_visits=visits,
+                             out_dir=args.save)  # fmt: skip
+    s = _score(predict_reward(res.model, held.features), held, cfg, anns)
+    s.update(train_s=time.perf_counter() - t, rho_s=shares)
+    args.out.write_text(json.dumps(s, indent=1, default=float))
+    print(f"within {s['within']:.3f} pooled {s['pooled']:.3f} cf_surface {s['cf_surface']:.3f} "
+          f"cf_between {s['cf_between']:.3f}; " + ", ".join(f"{p} {v:.2f}" for p, v in s["pairs"].items()))
+
+
+if __name__ == "__main__":
+    main()
