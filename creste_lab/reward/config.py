@@ -120,6 +120,10 @@ class MsfcnConfig:
     head is a plain 1×1 convolution with a bias (no normalisation of the reward itself). Default ``"none"``:
     on held-out areas the reference's BatchNorm + ReLU network ranked paving above road less often than
     chance (``docs/reward.md``); ``MsfcnConfig(norm="batch", output="relu")`` is the reference."""
+    kernels: str = "paper"
+    """Convolution kernels: ``"paper"`` (5 and 3 in the prepool, 3 in the skip branch and trunk) or ``"1x1"`` (every
+    convolution 1×1, the layout kept; the pooled trunk still mixes a ≈ 4×4 neighbourhood). Recorded in checkpoints;
+    checkpoints written before the field existed load as ``"paper"``."""
 
     def __post_init__(self) -> None:
         for name in ("prepool", "skip", "trunk"):
@@ -130,6 +134,8 @@ class MsfcnConfig:
             raise ValueError(f"MsfcnConfig.output must be 'relu' or 'linear', got {self.output!r}")
         if self.norm not in ("batch", "group", "none"):
             raise ValueError(f"MsfcnConfig.norm must be 'batch', 'group' or 'none', got {self.norm!r}")
+        if self.kernels not in ("paper", "1x1"):
+            raise ValueError(f"MsfcnConfig.kernels must be 'paper' or '1x1', got {self.kernels!r}")
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ Layout (a *ConvLayer* is conv (padding k//2, no bias) → BN → ReLU; all convs
 convolutions then carry biases); without BatchNorm the head is a plain 1×1 convolution with a bias,
 so the reward's scale is learned rather than re-standardised per batch.
 
-``kernels="1x1"`` (a constructor option, default ``"paper"``) makes every convolution 1×1 while keeping the
+``kernels="1x1"`` (:attr:`MsfcnConfig.kernels` or the constructor's override, default ``"paper"``) makes every convolution 1×1 while keeping the
 layout: each cell's prepool and skip features then read that cell only, and the trunk still sees the 2×2-pooled
 map (max pool, bilinear ×2), so the receptive field shrinks from ≥ 7×7 to the trunk's ≈ 4×4 footprint.
 
@@ -26,6 +26,8 @@ The reward has no action dependence.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import torch
 import torch.nn.functional as F
@@ -72,22 +74,26 @@ class MultiScaleFCN(nn.Module):
         torch.Size([2, 8, 16])
     """
 
-    def __init__(self, in_channels: int, config: MsfcnConfig | None = None, *, kernels: str = "paper") -> None:
+    def __init__(self, in_channels: int, config: MsfcnConfig | None = None, *, kernels: str | None = None) -> None:
         """Build the network.
 
         Args:
             in_channels: C, channels of the structured BEV input.
             config: widths and output head; None uses the paper's table.
             kernels: ``"paper"`` (5, 3 prepool; 3, 1 skip; 3, 1 trunk) or ``"1x1"`` (every convolution 1×1,
-                same layout and widths; the module docstring says what it still sees).
+                same layout and widths; the module docstring says what it still sees); None: ``config.kernels``.
+                Given, it overrides the config's and is recorded in :attr:`config` (and so in checkpoints).
         """
         super().__init__()
         if in_channels < 1:
             raise ValueError(f"MultiScaleFCN: in_channels must be >= 1, got {in_channels}")
-        if kernels not in KERNELS:
-            raise ValueError(f"MultiScaleFCN: kernels must be one of {tuple(KERNELS)}, got {kernels!r}")
-        k5, k3 = KERNELS[kernels]
         cfg = config or MsfcnConfig()
+        if kernels is not None:
+            if kernels not in KERNELS:
+                raise ValueError(f"MultiScaleFCN: kernels must be one of {tuple(KERNELS)}, got {kernels!r}")
+            cfg = dataclasses.replace(cfg, kernels=kernels)
+        kernels = cfg.kernels
+        k5, k3 = KERNELS[kernels]
         self.in_channels = in_channels
         self.config = cfg
         p0, p1 = cfg.prepool

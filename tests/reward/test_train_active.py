@@ -68,6 +68,30 @@ class TestTraining:
         torch.testing.assert_close(predict_reward(loaded, street_demos.features), predict_reward(res.model, street_demos.features))
         assert not loaded.training
 
+    def test_checkpoint_records_the_kernels(self, street_demos, tmp_path) -> None:
+        import json
+
+        from creste_lab.reward.train import save_checkpoint
+
+        torch.manual_seed(0)
+        net = MultiScaleFCN(street_demos.features.shape[1], TINY, kernels="1x1").eval()
+        assert net.config.kernels == "1x1" and net.prepool[0][0].kernel_size == (1, 1)
+        save_checkpoint(net, tmp_path / "k1")
+        loaded = load_checkpoint(tmp_path / "k1")
+        assert loaded.config.kernels == "1x1"
+        torch.testing.assert_close(loaded(street_demos.features[:2]), net(street_demos.features[:2]))
+        # a checkpoint written before the field existed loads with the paper kernels
+        meta = json.loads((tmp_path / "k1" / "reward.json").read_text())
+        assert meta["msfcn"].pop("kernels") == "1x1"
+        paper = MultiScaleFCN(street_demos.features.shape[1], TINY).eval()
+        save_checkpoint(paper, tmp_path / "old")
+        old = json.loads((tmp_path / "old" / "reward.json").read_text())
+        del old["msfcn"]["kernels"]
+        (tmp_path / "old" / "reward.json").write_text(json.dumps(old))
+        assert load_checkpoint(tmp_path / "old").config.kernels == "paper"
+        with pytest.raises(ValueError, match="kernels"):
+            MsfcnConfig(kernels="3x3")
+
     def test_deterministic_given_generator(self, street_demos) -> None:
         a, b = (train_reward_model(street_demos, FAST, TINY, generator=torch.Generator().manual_seed(3)) for _ in range(2))
         torch.testing.assert_close(predict_reward(a.model, street_demos.features), predict_reward(b.model, street_demos.features))
