@@ -64,14 +64,15 @@ def _cpu() -> str:
 
 def _configs(iters: int) -> dict[str, ObjectworldTrainConfig]:
     base = ObjectworldTrainConfig(iters=iters)
+    paper = dataclasses.replace(base.msfcn, kernels="paper")
     linear = ObjectworldTrainConfig(
         model="linear", lr=0.05, iters=iters, reward_l2=0.0, weight_decay=0.0, visitation="finite", vi_tol=1e-5
     )
     return {
         "msfcn": base,
-        "msfcn-paper": dataclasses.replace(base, kernels="paper"),
+        "msfcn-paper": dataclasses.replace(base, msfcn=paper),
         "msfcn-prev": dataclasses.replace(
-            base, kernels="paper", visitation="finite", vi_tol=1e-5, weight_decay=0.0, reward_l2=0.1
+            base, msfcn=paper, visitation="finite", vi_tol=1e-5, weight_decay=0.0, reward_l2=0.1
         ),
         "pointwise": dataclasses.replace(base, model="pointwise"),
         "linear": linear,

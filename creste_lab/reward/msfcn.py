@@ -16,8 +16,7 @@ Layout (a *ConvLayer* is conv (padding k//2, no bias) → BN → ReLU; all convs
 convolutions then carry biases); without BatchNorm the head is a plain 1×1 convolution with a bias,
 so the reward's scale is learned rather than re-standardised per batch.
 
-``kernels="1x1"`` (:attr:`MsfcnConfig.kernels` or the constructor's override, default ``"paper"``) makes every convolution 1×1 while keeping the
-layout: each cell's prepool and skip features then read that cell only, and the trunk still sees the 2×2-pooled
+``MsfcnConfig(kernels="1x1")`` (default ``"paper"``) makes every convolution 1×1 while keeping the layout: each cell's prepool and skip features then read that cell only, and the trunk still sees the 2×2-pooled
 map (max pool, bilinear ×2), so the receptive field shrinks from ≥ 7×7 to the trunk's ≈ 4×4 footprint.
 
 The paper preset uses the reference widths ``p = (64, 32)``, ``s = (32, 16)``, ``t = (32, 32)``;
@@ -26,8 +25,6 @@ The reward has no action dependence.
 """
 
 from __future__ import annotations
-
-import dataclasses
 
 import torch
 import torch.nn.functional as F
@@ -74,26 +71,18 @@ class MultiScaleFCN(nn.Module):
         torch.Size([2, 8, 16])
     """
 
-    def __init__(self, in_channels: int, config: MsfcnConfig | None = None, *, kernels: str | None = None) -> None:
+    def __init__(self, in_channels: int, config: MsfcnConfig | None = None) -> None:
         """Build the network.
 
         Args:
             in_channels: C, channels of the structured BEV input.
-            config: widths and output head; None uses the paper's table.
-            kernels: ``"paper"`` (5, 3 prepool; 3, 1 skip; 3, 1 trunk) or ``"1x1"`` (every convolution 1×1,
-                same layout and widths; the module docstring says what it still sees); None: ``config.kernels``.
-                Given, it overrides the config's and is recorded in :attr:`config` (and so in checkpoints).
+            config: widths, output head, norm and kernels (:data:`KERNELS`); None uses the paper's table.
         """
         super().__init__()
         if in_channels < 1:
             raise ValueError(f"MultiScaleFCN: in_channels must be >= 1, got {in_channels}")
         cfg = config or MsfcnConfig()
-        if kernels is not None:
-            if kernels not in KERNELS:
-                raise ValueError(f"MultiScaleFCN: kernels must be one of {tuple(KERNELS)}, got {kernels!r}")
-            cfg = dataclasses.replace(cfg, kernels=kernels)
-        kernels = cfg.kernels
-        k5, k3 = KERNELS[kernels]
+        k5, k3 = KERNELS[cfg.kernels]
         self.in_channels = in_channels
         self.config = cfg
         p0, p1 = cfg.prepool
@@ -101,7 +90,6 @@ class MultiScaleFCN(nn.Module):
         t0, t1 = cfg.trunk
         n = cfg.norm
         bias = n == "none"
-        self.kernels = kernels
         self.prepool = nn.Sequential(ConvLayer(in_channels, p0, k5, n), ConvLayer(p0, p1, k3, n))
         self.skip = nn.Sequential(ConvLayer(p1, s0, k3, n), ConvLayer(s0, s1, 1, n))
         self.trunk = nn.Sequential(

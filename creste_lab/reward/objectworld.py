@@ -78,7 +78,7 @@ from torch import Tensor, nn
 
 from creste_lab.reward.config import MsfcnConfig
 from creste_lab.reward.irl import irl_visitation_loss, smoothness_penalty
-from creste_lab.reward.msfcn import KERNELS, MultiScaleFCN
+from creste_lab.reward.msfcn import MultiScaleFCN
 from creste_lab.reward.tabular import (
     TabularMDP,
     finite_horizon_soft_policy,
@@ -113,7 +113,7 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-DEFAULT_MSFCN = MsfcnConfig(prepool=(8, 8), skip=(8, 4), trunk=(8, 8), output="linear", norm="none")
+DEFAULT_MSFCN = MsfcnConfig(prepool=(8, 8), skip=(8, 4), trunk=(8, 8), output="linear", norm="none", kernels="1x1")
 """Small MS-FCN for a 32×32 Objectworld: signed reward, no normalisation (wider nets do no better here)."""
 
 
@@ -445,11 +445,9 @@ class ObjectworldTrainConfig:
     """``"msfcn"`` (:class:`MultiScaleFCN` on the continuous features), ``"pointwise"`` (:class:`PointwiseReward`
     on the continuous features, a reference) or ``"linear"`` (:class:`LinearReward` on the discrete features)."""
     msfcn: MsfcnConfig = field(default_factory=lambda: DEFAULT_MSFCN)
-    """Widths / head / norm of the MS-FCN."""
-    kernels: str = "1x1"
-    """Kernel set of the MS-FCN (:data:`~creste_lab.reward.msfcn.KERNELS`): ``"1x1"`` (every convolution 1×1; the
-    pooled trunk still mixes a ≈ 4×4 neighbourhood) or ``"paper"`` (5/3 kernels, a ≥ 7×7 receptive field, which
-    tells the training world's cells apart and transfers worse; ``docs/objectworld.md``)."""
+    """Widths / head / norm / kernels of the MS-FCN. :data:`DEFAULT_MSFCN` has ``kernels="1x1"`` (every convolution
+    1×1; the pooled trunk still mixes a ≈ 4×4 neighbourhood); ``"paper"`` (5/3 kernels, a ≥ 7×7 receptive field)
+    tells the training world's cells apart and transfers worse (``docs/objectworld.md``)."""
     iters: int = 200
     """Full-batch Adam steps."""
     lr: float = 1e-2
@@ -497,8 +495,6 @@ class ObjectworldTrainConfig:
             raise ValueError("ObjectworldTrainConfig: need iters >= 0, lr > 0, weight_decay >= 0, feature_scale > 0")
         if self.feature_transform not in FEATURE_TRANSFORMS:
             raise ValueError(f"ObjectworldTrainConfig.feature_transform must be one of {FEATURE_TRANSFORMS}")
-        if self.kernels not in KERNELS:
-            raise ValueError(f"ObjectworldTrainConfig.kernels must be one of {tuple(KERNELS)}, got {self.kernels!r}")
         if self.augment not in ("dihedral", "none"):
             raise ValueError(f"ObjectworldTrainConfig.augment must be 'dihedral' or 'none', got {self.augment!r}")
         if self.reward_l2 < 0 or self.smooth_weight < 0 or self.input_noise < 0:
@@ -624,7 +620,7 @@ def train_objectworld(
         torch.manual_seed(int(rng.integers(0, 2**31 - 1)))
         model: nn.Module
         if cfg.model == "msfcn":
-            model = MultiScaleFCN(x.shape[1], cfg.msfcn, kernels=cfg.kernels)
+            model = MultiScaleFCN(x.shape[1], cfg.msfcn)
         elif cfg.model == "pointwise":
             model = PointwiseReward(x.shape[1])
         else:

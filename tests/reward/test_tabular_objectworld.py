@@ -13,6 +13,7 @@ from creste_lab.reward.config import MsfcnConfig
 from creste_lab.reward.irl import irl_visitation_loss, normalize_visits
 from creste_lab.reward.msfcn import MultiScaleFCN
 from creste_lab.reward.objectworld import (
+    DEFAULT_MSFCN,
     Objectworld,
     ObjectworldConfig,
     ObjectworldTrainConfig,
@@ -388,7 +389,7 @@ def test_train_config_validation() -> None:
     with pytest.raises(ValueError):
         ObjectworldTrainConfig(augment="flip")
     with pytest.raises(ValueError):
-        ObjectworldTrainConfig(kernels="3x3")
+        ObjectworldTrainConfig(msfcn=dataclasses.replace(DEFAULT_MSFCN, kernels="3x3"))
     with pytest.raises(ValueError):
         ObjectworldConfig(size=15)
 
@@ -400,11 +401,11 @@ def test_msfcn_1x1_kernels_keep_the_layout_and_shrink_the_receptive_field() -> N
     torch.manual_seed(0)
     paper = MultiScaleFCN(4, cfg)
     torch.manual_seed(0)
-    net = MultiScaleFCN(4, cfg, kernels="1x1")
+    net = MultiScaleFCN(4, dataclasses.replace(cfg, kernels="1x1"))
     assert list(net.state_dict()) == list(paper.state_dict())
     assert {m.kernel_size for m in net.modules() if isinstance(m, torch.nn.Conv2d)} == {(1, 1)}
     with pytest.raises(ValueError, match="kernels"):
-        MultiScaleFCN(4, cfg, kernels="3x3")
+        MultiScaleFCN(4, dataclasses.replace(cfg, kernels="3x3"))
     x = torch.rand(1, 4, 16, 16, dtype=torch.float64, requires_grad=True)
     for model, reach in ((net.double(), False), (paper.double(), True)):
         (grad,) = torch.autograd.grad(model(x)[0, 8, 8], x)

@@ -74,7 +74,7 @@ class TestTraining:
         from creste_lab.reward.train import save_checkpoint
 
         torch.manual_seed(0)
-        net = MultiScaleFCN(street_demos.features.shape[1], TINY, kernels="1x1").eval()
+        net = MultiScaleFCN(street_demos.features.shape[1], dataclasses.replace(TINY, kernels="1x1")).eval()
         assert net.config.kernels == "1x1" and net.prepool[0][0].kernel_size == (1, 1)
         save_checkpoint(net, tmp_path / "k1")
         loaded = load_checkpoint(tmp_path / "k1")
