@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 
 from creste_lab.geometry import BevGrid
-from creste_lab.reward.annotations import Annotation
+from creste_lab.reward.annotations import BAD, Annotation
 from creste_lab.reward.config import IrlConfig
 from creste_lab.reward.demos import DemoSet, _densify, ego_to_world, path_cells
 from creste_lab.reward.irl import solve_policy
@@ -179,23 +179,27 @@ def _true_cost_per_m(world, pose_xyyaw: np.ndarray, xy_ego: np.ndarray) -> float
     return _mean(path_true_cost(world, xy), length)
 
 
-def _between_pairs(cost: np.ndarray, ann: Annotation, demos: DemoSet, k: int,
-                   world_of: Callable[[str], object]) -> tuple[int, float]:  # fmt: skip
-    """(pairs, correct) of :attr:`RewardReport.cf_between_accuracy` for window ``k``."""
-    w = demos.windows[k]
-    world = world_of(w.area)
-    cands = ann.trajectories[1:]
-    true = [_true_cost_per_m(world, w.pose_xyyaw, t) for t in cands]
-    learned = [_mean(*_path_cost_integral(cost, t, demos.grid)) for t in cands]
+def _ordered(cheaper: float, dearer: float) -> float:
+    """1 when the learned cost orders two paths as ``cheaper < dearer``, 1/2 on a tie (within 1e-9), else 0."""
+    d = dearer - cheaper
+    return 1.0 if d > 1e-9 else 0.5 if abs(d) <= 1e-9 else 0.0
+
+
+def _between_pairs(true: Sequence[float], learned: Sequence[float]) -> tuple[int, float]:
+    """(pairs, correct) of :attr:`RewardReport.cf_between_accuracy` over one window's candidates.
+
+    Args:
+        true: hidden cost per metre of each candidate (inf: lethal).
+        learned: mean learned cost per metre of each candidate.
+    """
     pairs, correct = 0, 0.0
-    for i in range(len(cands)):
-        for j in range(i + 1, len(cands)):
+    for i in range(len(true)):
+        for j in range(i + 1, len(true)):
             lo, hi = (i, j) if true[i] <= true[j] else (j, i)
             if math.isinf(true[lo]) or not true[hi] > 1.1 * true[lo]:
                 continue
             pairs += 1
-            d = learned[hi] - learned[lo]
-            correct += 1.0 if d > 1e-9 else 0.5 if abs(d) <= 1e-9 else 0.0
+            correct += _ordered(learned[lo], learned[hi])
     return pairs, correct
 
 
@@ -384,25 +388,21 @@ def evaluate_reward(
             if ann is None:
                 continue
             cost = _minmax_cost(reward[k], fov)  # one costmap per window, each path integrated once
-            p, q = _between_pairs(cost, ann, demos, k, world_of)
-            between_pairs += p
-            between_correct += q
-            if not ann.bad:
-                continue
-            int_exp, len_exp = _path_cost_integral(cost, ann.expert, demos.grid)
-            mean_exp = _mean(int_exp, len_exp)
             w = demos.windows[k]
             world = world_of(w.area)
-            true_exp = _true_cost_per_m(world, w.pose_xyyaw, ann.expert)
-            for bad in ann.bad:
-                int_bad, len_bad = _path_cost_integral(cost, bad, demos.grid)
+            paths = ann.trajectories  # the expert first
+            integral = [_path_cost_integral(cost, t, demos.grid) for t in paths]
+            learned = [_mean(*x) for x in integral]
+            true = [_true_cost_per_m(world, w.pose_xyyaw, t) for t in paths]
+            p, q = _between_pairs(true[1:], learned[1:])
+            between_pairs += p
+            between_correct += q
+            for i in np.flatnonzero(np.asarray(ann.labels) == BAD).tolist():
                 pairs += 1
-                correct += int(int_exp < int_bad)  # the expert scores strictly above the candidate
-                true_bad = _true_cost_per_m(world, w.pose_xyyaw, bad)
-                if true_bad > 1.1 * true_exp:  # inf (lethal) included
+                correct += int(integral[0][0] < integral[i][0])  # the expert scores strictly above the candidate
+                if true[i] > 1.1 * true[0]:  # inf (lethal) included
                     surf_pairs += 1
-                    mean_bad = _mean(int_bad, len_bad)
-                    surf_correct += 1.0 if mean_exp < mean_bad - 1e-9 else 0.5 if abs(mean_exp - mean_bad) <= 1e-9 else 0.0
+                    surf_correct += _ordered(learned[0], learned[i])
     n = len(demos)
     haus_a = np.asarray(haus)
     return RewardReport(
