@@ -59,6 +59,15 @@ def _score(reward: torch.Tensor, held, cfg, anns) -> dict:
             "match": ev.expert_match_rate, "regret": ev.mean_regret, "lethal": ev.lethal_rate}  # fmt: skip
 
 
+def heldout_windows(cfg, demos_cfg, n: int = 300):
+    """The held-out windows every reward is scored on (kaisaniemi, siltasaari; 4 routes per area, seed 1000) and
+    their simulator-labelled candidates: ``(DemoSet, annotations)``."""
+    spec = reward_grid(get_preset("lab").bev)
+    held = build_demo_set(area_names("heldout"), spec, dataclasses.replace(demos_cfg, routes_per_area=4), seed=1000,
+                          max_windows=n, rng=np.random.default_rng(1000))  # fmt: skip
+    return held, _heldout_annotations(held, cfg, 0)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
@@ -100,9 +109,7 @@ def main() -> None:
     cfg = dataclasses.replace(cfg, demos=demos_cfg, active=active)
     spec = reward_grid(get_preset("lab").bev)
     t0 = time.perf_counter()
-    held = build_demo_set(area_names("heldout"), spec, dataclasses.replace(demos_cfg, routes_per_area=4), seed=1000,
-                          max_windows=args.heldout_windows, rng=np.random.default_rng(1000))  # fmt: skip
-    anns = _heldout_annotations(held, cfg, 0)
+    held, anns = heldout_windows(cfg, demos_cfg, args.heldout_windows)
     results: dict[str, list[dict]] = {"oracle": [_score(oracle_reward(held), held, cfg, anns)],
                                       "zero": [_score(torch.zeros_like(held.cost), held, cfg, anns)]}  # fmt: skip
     print(f"{len(held)} held-out windows ({time.perf_counter() - t0:.0f} s)")

@@ -28,13 +28,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from reward_heldout import _score  # benchmarks/ is the script's folder
+from reward_heldout import _score, heldout_windows  # benchmarks/ is the script's folder
 
 from creste_lab.config import get_preset
 from creste_lab.reward.active import annotate_windows, counterfactual_visits, select_for_annotation
 from creste_lab.reward.annotations import AnnotationStore
 from creste_lab.reward.bev_inputs import STATIC_CLASSES
-from creste_lab.reward.commands import _heldout_annotations
 from creste_lab.reward.config import get_reward_preset, reward_grid
 from creste_lab.reward.demos import build_demo_set
 from creste_lab.reward.evaluate import rollout_deviation
@@ -76,8 +75,7 @@ def main() -> None:
     demos_cfg = dataclasses.replace(cfg.demos, routes_per_area=4)
     spec = reward_grid(get_preset("lab").bev)
     t0 = time.perf_counter()
-    held = build_demo_set(area_names("heldout"), spec, demos_cfg, seed=1000, max_windows=300, rng=np.random.default_rng(1000))
-    anns = _heldout_annotations(held, cfg, 0)
+    held, anns = heldout_windows(cfg, demos_cfg)
     train = build_demo_set(area_names("train"), spec, demos_cfg, seed=args.seed, rng=np.random.default_rng(args.seed))
     print(f"{len(train)} training, {len(held)} held-out windows ({time.perf_counter() - t0:.0f} s)", flush=True)
     seed_dir = args.work / f"seed{args.seed}"
