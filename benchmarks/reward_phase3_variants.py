@@ -8,6 +8,7 @@ Run ``python benchmarks/reward_heldout.py --epochs 4 --routes-per-area 4 --selec
     python benchmarks/reward_phase3_variants.py --seed 1 --costly 0 --out s1_c0.json         # costly detours weigh 0
     python benchmarks/reward_phase3_variants.py --seed 1 --offset-per-m 0.4 --store S1_CONE --out s1_cone.json
     python benchmarks/reward_phase3_variants.py --seed 1 --select 400 --store S1_400 --out s1_400.json
+    python benchmarks/reward_phase3_variants.py --seed 1 --select 400 --store S1_400 --rank-weight 1 --out s1_rank.json
 
 Each run rebuilds the seed's training windows and the 300 held-out windows exactly as ``reward_heldout.py`` does,
 trains Phase III from scratch (α of the lab preset, 4 epochs, initialisation ``torch.Generator().manual_seed(init)``,
@@ -31,7 +32,7 @@ import torch
 from reward_heldout import _score, heldout_windows  # benchmarks/ is the script's folder
 
 from creste_lab.config import get_preset
-from creste_lab.reward.active import annotate_windows, counterfactual_visits, select_for_annotation
+from creste_lab.reward.active import annotate_windows, counterfactual_paths, counterfactual_visits, select_for_annotation
 from creste_lab.reward.annotations import AnnotationStore
 from creste_lab.reward.bev_inputs import STATIC_CLASSES
 from creste_lab.reward.config import get_reward_preset, reward_grid
@@ -65,6 +66,11 @@ def main() -> None:
     ap.add_argument("--select", type=int, default=None,
                     help="label the N windows whose Phase I plan strays farthest, the seed's labels kept (needs --store)")
     ap.add_argument("--store", type=Path, default=None, help="annotation store written by --offset-per-m / --select")
+    ap.add_argument("--alpha", type=float, default=None, help="alpha of Phase III (default: the preset's)")
+    ap.add_argument("--rank-weight", type=float, default=None,
+                    help="IrlConfig.cf_rank_weight: per-trajectory ranking term on the rejected candidates (default: the preset's)")
+    ap.add_argument("--rank-temperature", type=float, default=None, help="IrlConfig.cf_rank_temperature (default: the preset's)")
+    ap.add_argument("--epochs", type=int, default=4, help="Phase III epochs")
     ap.add_argument("--save", type=Path, default=None, help="write the Phase III checkpoint here")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
@@ -102,14 +108,24 @@ def main() -> None:
     shares = _rho_s_shares(visits, has, train.features, spec.fov_mask())
     print(f"{int(has.sum())} windows with counterfactuals; rho_S in the FOV {shares['in_fov']:.3f}, by class "
           f"{shares['by_class']}", flush=True)  # fmt: skip
+    irl3 = dataclasses.replace(cfg.irl, alpha=cfg.active.phase3_alpha if args.alpha is None else args.alpha,
+                               epochs=args.epochs)  # fmt: skip
+    if args.rank_weight is not None:
+        irl3 = dataclasses.replace(irl3, cf_rank_weight=args.rank_weight)
+    if args.rank_temperature is not None:
+        irl3 = dataclasses.replace(irl3, cf_rank_temperature=args.rank_temperature)
+    paths = weights_k = None
+    if irl3.cf_rank_weight > 0:
+        paths, weights_k = counterfactual_paths(train, store, reason_weights=weights)
     if args.repeat > 1:
         idx = torch.cat([torch.arange(len(train))] + [torch.nonzero(has).flatten()] * (args.repeat - 1))
         train, visits = train.subset(idx.tolist()), visits[idx]
-    irl3 = dataclasses.replace(cfg.irl, alpha=cfg.active.phase3_alpha, epochs=4)
+        if paths is not None:
+            paths, weights_k = paths[idx], weights_k[idx]
     init = args.seed if args.init is None else args.init
     t = time.perf_counter()
     res = train_reward_model(train, irl3, cfg.msfcn, generator=torch.Generator().manual_seed(init), cf_visits=visits,
-                             out_dir=args.save)  # fmt: skip
+                             cf_paths=paths, cf_weights=weights_k, out_dir=args.save)  # fmt: skip
     s = _score(predict_reward(res.model, held.features), held, cfg, anns)
     s.update(train_s=time.perf_counter() - t, rho_s=shares)
     args.out.write_text(json.dumps(s, indent=1, default=float))

@@ -39,6 +39,7 @@ __all__ = [
     "ActiveResult",
     "select_for_annotation",
     "annotate_windows",
+    "counterfactual_paths",
     "counterfactual_visits",
     "run_active_learning",
 ]
@@ -165,6 +166,52 @@ def counterfactual_visits(
     return visits, has
 
 
+def counterfactual_paths(
+    demos: DemoSet,
+    store: AnnotationStore,
+    *,
+    reason_weights: Mapping[str, float] | None = None,
+    max_paths: int | None = None,
+) -> tuple[Tensor, Tensor]:
+    """Each window's rejected candidates one by one, for the ranking term
+    (:func:`~creste_lab.reward.irl.counterfactual_ranking_loss`).
+
+    Args:
+        demos: the windows.
+        store: their annotations.
+        reason_weights: weight per rejection reason, as :func:`counterfactual_visits`.
+        max_paths: K, the most candidates kept per window (the first ones); None: the largest count.
+
+    Returns:
+        ``(paths, weights)``: (N, K, H, W) bool binary rasters (zeros as padding) and (N, K) float32
+        weights (0 for padding).
+    """
+    N = len(demos)
+    H, W = demos.grid.shape
+    anns = store.load_many([demos.key(k) for k in range(N)])
+    per: list[list[tuple[np.ndarray, float]]] = []
+    for k in range(N):
+        ann = anns.get(demos.key(k))
+        rows: list[tuple[np.ndarray, float]] = []
+        if ann is not None:
+            reasons = ann.reasons if len(ann.reasons) == len(ann.labels) else ((),) * len(ann.labels)
+            for t, lab, why in zip(ann.trajectories, ann.labels, reasons):
+                if lab != BAD:
+                    continue
+                w = 1.0 if reason_weights is None or not why else max(float(reason_weights.get(r, 1.0)) for r in why)
+                if w > 0:
+                    rows.append((t, w))
+        per.append(rows if max_paths is None else rows[:max_paths])
+    K = max([len(r) for r in per] + [1])
+    paths = torch.zeros(N, K, H, W, dtype=torch.bool)
+    weights = torch.zeros(N, K)
+    for k, rows in enumerate(per):
+        for j, (t, w) in enumerate(rows):
+            paths[k, j] = rasterise_path(t, demos.grid, weighting="binary") > 0
+            weights[k, j] = w
+    return paths, weights
+
+
 def run_active_learning(
     demos: DemoSet,
     cfg: RewardConfig,
@@ -210,8 +257,12 @@ def run_active_learning(
         logger.info("round %d: %d selected (%d new), %d windows with bad counterfactuals", i, len(idx), n_new, int(has.sum()))
         irl3 = dataclasses.replace(cfg.irl, alpha=a.phase3_alpha, epochs=a.phase3_epochs)
         init = copy.deepcopy(current).train() if a.phase3_init == "warm" else None
-        train = train_reward_model(demos, irl3, cfg.msfcn, generator=generator, cf_visits=visits, encoder=encoder,
-                                   model=init, out_dir=sub(f"round{i}"), progress=progress)  # fmt: skip
+        paths, weights = (None, None)
+        if irl3.cf_rank_weight > 0:
+            paths, weights = counterfactual_paths(demos, store, reason_weights=dict(a.reason_weights) or None)
+        train = train_reward_model(demos, irl3, cfg.msfcn, generator=generator, cf_visits=visits, cf_paths=paths,
+                                   cf_weights=weights, encoder=encoder, model=init, out_dir=sub(f"round{i}"),
+                                   progress=progress)  # fmt: skip
         num_bad = sum(len(ann.bad) for ann in store.load_many([demos.key(k) for k in range(len(demos))]).values())
         result.rounds.append(RoundResult(tuple(demos.key(k) for k in idx.tolist()), dev, num_bad, train))
         current = train.model

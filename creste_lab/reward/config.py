@@ -164,6 +164,12 @@ class IrlConfig:
     """Weight of the counterfactual visitation in the negative term (0 = MaxEnt; 0.5 in Phase III)."""
     maxent_weight: float = 1.0
     """Weight of the visitation term (reference ``maxent_weight``)."""
+    cf_rank_weight: float = 0.0
+    """Weight of the per-trajectory counterfactual ranking term
+    (:func:`~creste_lab.reward.irl.counterfactual_ranking_loss`) where rejected candidates are given; 0 = off
+    (the paper: counterfactuals enter only through ρ_S and α)."""
+    cf_rank_temperature: float = 0.1
+    """τ of the ranking term, reward per expert cell."""
     grad_penalty_weight: float = 1.0
     """α_reg of the two-sided gradient penalty (paper 1.0; reference configs 0.01 or 1e−4)."""
     smooth_weight: float = 4.0
@@ -197,7 +203,9 @@ class IrlConfig:
             raise ValueError(f"IrlConfig.alpha must be in [0, 1], got {self.alpha}")
         if self.vi_iters < 1 or self.horizon < 1 or self.epochs < 0 or self.batch_size < 1:
             raise ValueError("IrlConfig: vi_iters, horizon and batch_size must be >= 1 and epochs >= 0")
-        for name in ("maxent_weight", "grad_penalty_weight", "smooth_weight", "lr", "weight_decay"):
+        if not self.cf_rank_temperature > 0:
+            raise ValueError(f"IrlConfig.cf_rank_temperature must be > 0, got {self.cf_rank_temperature}")
+        for name in ("maxent_weight", "cf_rank_weight", "grad_penalty_weight", "smooth_weight", "lr", "weight_decay"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"IrlConfig.{name} must be >= 0, got {getattr(self, name)}")
 

@@ -42,6 +42,7 @@ from creste_lab.reward.mdp import (
 )
 
 __all__ = [
+    "counterfactual_ranking_loss",
     "normalize_visits",
     "mix_visitation",
     "irl_visitation_loss",
@@ -159,6 +160,70 @@ def irl_visitation_loss(
 def maxent_loss(reward: Tensor, expert_visits: Tensor, policy_visits: Tensor, *, mask: Tensor | None = None) -> Tensor:
     """Plain MaxEnt IRL, ``mean_b ⟨ρ_π − ρ_E, M ⊙ r⟩`` — :func:`irl_visitation_loss` with α = 0."""
     return irl_visitation_loss(reward, expert_visits, policy_visits, None, alpha=0.0, mask=mask)
+
+
+def counterfactual_ranking_loss(
+    reward: Tensor,
+    expert_visits: Tensor,
+    cf_paths: Tensor,
+    cf_weights: Tensor,
+    *,
+    mask: Tensor | None = None,
+    temperature: float = 0.1,
+) -> Tensor:
+    """Per-trajectory ranking of the expert over its rejected counterfactuals (Bradley–Terry).
+
+    For window b with expert cells E and rejected rasters S_k (binary, masked), the returns per expert cell
+    ``R_E = ⟨E, r⟩ / |E|`` and ``R_k = ⟨S_k, r⟩ / |E|`` are compared:
+    ``loss_b = Σ_k w_k · softplus((R_k − R_E) / τ) / Σ_k [w_k > 0]``, averaged over the batch (windows
+    without a rejected candidate add 0). Cells a candidate shares with the expert cancel exactly, and a
+    pair that is already ordered by a few τ stops pushing, unlike the summed ρ_S of
+    :func:`irl_visitation_loss`, which pushes down every cell any rejected candidate crosses for as long as
+    training lasts.
+
+    Args:
+        reward: (B, H, W) reward (with grad).
+        expert_visits: (B, H, W) expert visitation (its support is the expert's cells).
+        cf_paths: (B, K, H, W) binary rasters of up to K rejected candidates (zeros as padding).
+        cf_weights: (B, K) weight of each (0 for padding).
+        mask: (H, W) FOV mask, or None for the whole grid.
+        temperature: τ, reward per expert cell.
+
+    Returns:
+        Scalar loss.
+
+    Raises:
+        ValueError: on mismatched shapes or a non-positive temperature.
+
+    Example:
+        >>> r = torch.tensor([[[0.0, -1.0]]])
+        >>> e = torch.tensor([[[1.0, 0.0]]])
+        >>> s = torch.tensor([[[[0.0, 1.0]]]])
+        >>> round(float(counterfactual_ranking_loss(r, e, s, torch.ones(1, 1), temperature=1.0)), 4)  # softplus(-1)
+        0.3133
+    """
+    if not temperature > 0:
+        raise ValueError(f"counterfactual_ranking_loss: temperature must be > 0, got {temperature}")
+    if reward.ndim != 3 or expert_visits.shape != reward.shape:
+        raise ValueError(f"counterfactual_ranking_loss: reward {tuple(reward.shape)} and expert_visits "
+                         f"{tuple(expert_visits.shape)} must be the same (B, H, W)")  # fmt: skip
+    B, H, W = reward.shape
+    if cf_paths.ndim != 4 or tuple(cf_paths.shape[0:1]) + tuple(cf_paths.shape[2:]) != (B, H, W):
+        raise ValueError(f"counterfactual_ranking_loss: cf_paths must be (B, K, H, W) = ({B}, K, {H}, {W}), "
+                         f"got {tuple(cf_paths.shape)}")  # fmt: skip
+    if tuple(cf_weights.shape) != tuple(cf_paths.shape[:2]):
+        raise ValueError(f"counterfactual_ranking_loss: cf_weights {tuple(cf_weights.shape)} must be "
+                         f"{tuple(cf_paths.shape[:2])}")  # fmt: skip
+    m = torch.ones(H, W, dtype=reward.dtype) if mask is None else mask.to(reward.dtype)
+    e = (expert_visits.detach() > 0).to(reward.dtype) * m
+    n_e = e.sum(dim=(1, 2)).clamp(min=1.0)
+    r_e = (e * reward).sum(dim=(1, 2)) / n_e
+    s = cf_paths.detach().to(reward.dtype) * m
+    r_k = torch.einsum("bkhw,bhw->bk", s, reward) / n_e[:, None]
+    w = cf_weights.detach().to(reward.dtype)
+    per = (w * torch.nn.functional.softplus((r_k - r_e[:, None]) / temperature)).sum(1)
+    count = (w > 0).sum(1).clamp(min=1).to(reward.dtype)
+    return (per / count).mean()
 
 
 def gradient_penalty(reward: Tensor, inputs: Tensor, *, mask: Tensor | None = None) -> Tensor:
@@ -284,6 +349,8 @@ class IrlStep:
     """(B, H, W) expert visitation as given."""
     cf_visits: Tensor | None
     """(B, H, W) counterfactual visitation as given, or None."""
+    rank_loss: Tensor | None = None
+    """Scalar counterfactual ranking term (detached; None when not computed)."""
 
 
 def irl_step(
@@ -295,6 +362,8 @@ def irl_step(
     cfg: IrlConfig,
     *,
     cf_visits: Tensor | None = None,
+    cf_paths: Tensor | None = None,
+    cf_weights: Tensor | None = None,
     mask: Tensor | None = None,
 ) -> IrlStep:
     """Forward one batch: reward, soft VI + visitation (no grad), loss with both penalties.
@@ -310,6 +379,9 @@ def irl_step(
         goal_cells: (B, 2) goal states.
         cfg: loss weights, α and MDP settings.
         cf_visits: (B, H, W) ρ_S (zeros for samples without counterfactuals) or None.
+        cf_paths: (B, K, H, W) rasters of the rejected candidates for the ranking term
+            (:func:`counterfactual_ranking_loss`, weight ``cfg.cf_rank_weight``), or None.
+        cf_weights: (B, K) their weights (0 = padding); required with ``cf_paths``.
         mask: (H, W) FOV mask, or None.
 
     Returns:
@@ -324,4 +396,13 @@ def irl_step(
     gp = gradient_penalty(reward, x, mask=mask) if cfg.grad_penalty_weight > 0 else zero
     sm = smoothness_penalty(reward, mask=mask) if cfg.smooth_weight > 0 else zero
     loss = cfg.maxent_weight * vis + cfg.grad_penalty_weight * gp + cfg.smooth_weight * sm
-    return IrlStep(loss, vis.detach(), gp.detach(), sm.detach(), reward.detach(), policy, visits, expert_visits, cf_visits)
+    rank = None
+    if cf_paths is not None and cfg.cf_rank_weight > 0:
+        if cf_weights is None:
+            raise ValueError("irl_step: cf_paths needs cf_weights")
+        rank = counterfactual_ranking_loss(reward, expert_visits, cf_paths, cf_weights, mask=mask,
+                                           temperature=cfg.cf_rank_temperature)  # fmt: skip
+        loss = loss + cfg.cf_rank_weight * rank
+        rank = rank.detach()
+    return IrlStep(loss, vis.detach(), gp.detach(), sm.detach(), reward.detach(), policy, visits, expert_visits, cf_visits,
+                   rank)  # fmt: skip

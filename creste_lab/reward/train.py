@@ -72,6 +72,8 @@ def train_reward_model(
     *,
     generator: torch.Generator,
     cf_visits: Tensor | None = None,
+    cf_paths: Tensor | None = None,
+    cf_weights: Tensor | None = None,
     encoder: nn.Module | None = None,
     model: MultiScaleFCN | None = None,
     out_dir: Path | None = None,
@@ -85,6 +87,9 @@ def train_reward_model(
         msfcn: network widths (used when ``model`` is None).
         generator: shuffling and initialisation randomness.
         cf_visits: (N, H, W) counterfactual visitation aligned with ``demos`` (zeros where none), or None.
+        cf_paths: (N, K, H, W) rasters of each window's rejected candidates for the ranking term
+            (``irl.cf_rank_weight``; :func:`~creste_lab.reward.active.counterfactual_paths`), or None.
+        cf_weights: (N, K) their weights (0 = padding); required with ``cf_paths``.
         encoder: optional frozen perceptual encoder applied to ``demos.features`` (eval mode, no grad).
         model: a network to continue training; None builds a fresh one (Xavier init from ``generator``).
         out_dir: where to write ``reward.safetensors``, ``reward.json``, ``metrics.csv`` and the per-epoch
@@ -96,11 +101,19 @@ def train_reward_model(
         A :class:`TrainResult`.
 
     Raises:
-        ValueError: if ``cf_visits`` does not match the demonstrations.
+        ValueError: if ``cf_visits`` or ``cf_paths`` / ``cf_weights`` do not match the demonstrations.
     """
     N = len(demos)
     if cf_visits is not None and tuple(cf_visits.shape) != tuple(demos.expert_visits.shape):
         raise ValueError(f"cf_visits must be {tuple(demos.expert_visits.shape)}, got {tuple(cf_visits.shape)}")
+    if (cf_paths is None) != (cf_weights is None):
+        raise ValueError("train_reward_model: cf_paths and cf_weights go together")
+    if cf_paths is not None:
+        H, W = demos.expert_visits.shape[1:]
+        if cf_paths.ndim != 4 or cf_paths.shape[0] != N or tuple(cf_paths.shape[2:]) != (H, W):
+            raise ValueError(f"cf_paths must be ({N}, K, {H}, {W}), got {tuple(cf_paths.shape)}")
+        if tuple(cf_weights.shape) != tuple(cf_paths.shape[:2]):
+            raise ValueError(f"cf_weights must be {tuple(cf_paths.shape[:2])}, got {tuple(cf_weights.shape)}")
     if encoder is not None:
         encoder.eval()
         for p in encoder.parameters():
@@ -116,7 +129,8 @@ def train_reward_model(
     history: list[dict[str, float]] = []
     start_epoch = 0
     state_path = None if out_dir is None else Path(out_dir) / STATE_FILE
-    data_key = _fingerprint(demos.expert_visits, cf_visits, demos.features[:: max(1, N // 64)])
+    data_key = _fingerprint(demos.expert_visits, cf_visits, demos.features[:: max(1, N // 64)],
+                            *(() if cf_paths is None else (cf_paths.float().sum(1), cf_weights)))  # fmt: skip
     if state_path is not None and state_path.exists():
         start_epoch, history = _resume(state_path, model, opt, sched, generator, irl, N, data_key)
         logger.info("train_reward_model: resuming %s at epoch %d of %d", state_path, start_epoch, irl.epochs)
@@ -128,6 +142,8 @@ def train_reward_model(
         t0 = time.perf_counter()
         perm = torch.randperm(N, generator=generator)
         sums = {"loss": 0.0, "vis_loss": 0.0, "grad_penalty": 0.0, "smooth_penalty": 0.0}
+        if cf_paths is not None and irl.cf_rank_weight > 0:
+            sums["rank_loss"] = 0.0
         steps = 0
         for b in range(0, N, irl.batch_size):
             idx = perm[b : b + irl.batch_size]
@@ -135,8 +151,10 @@ def train_reward_model(
                 continue
             x = _encode(encoder, demos.features[idx])
             cf = None if cf_visits is None else cf_visits[idx]
+            paths = None if cf_paths is None else (cf_paths[idx], cf_weights[idx])
             step = irl_step(model, x, demos.expert_visits[idx], demos.start_cells[idx], demos.goal_cells[idx], irl,
-                            cf_visits=cf, mask=mask)  # fmt: skip
+                            cf_visits=cf, cf_paths=None if paths is None else paths[0],
+                            cf_weights=None if paths is None else paths[1], mask=mask)  # fmt: skip
             opt.zero_grad(set_to_none=True)
             step.loss.backward()
             opt.step()
@@ -144,6 +162,8 @@ def train_reward_model(
             sums["vis_loss"] += float(step.vis_loss)
             sums["grad_penalty"] += float(step.grad_penalty)
             sums["smooth_penalty"] += float(step.smooth_penalty)
+            if step.rank_loss is not None:
+                sums["rank_loss"] += float(step.rank_loss)
             steps += 1
             bar.update(1)
         row = {k: v / max(steps, 1) for k, v in sums.items()}

@@ -1,0 +1,146 @@
+"""The per-trajectory counterfactual ranking term: hand-worked values, its gradient, padding and the data path."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from creste_lab.reward.active import counterfactual_paths, run_active_learning
+from creste_lab.reward.annotations import BAD, GOOD, Annotation, AnnotationStore
+from creste_lab.reward.config import IrlConfig, MsfcnConfig, get_reward_preset
+from creste_lab.reward.irl import counterfactual_ranking_loss
+from creste_lab.reward.train import train_reward_model
+
+TINY = MsfcnConfig(prepool=(8, 8), skip=(8, 4), trunk=(8, 8))
+
+
+def _line() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One 1×4 window: the expert on cells 0–1, a rejected candidate on cells 1–2 (cell 1 shared)."""
+    e = torch.tensor([[[1.0, 1.0, 0.0, 0.0]]])
+    s = torch.tensor([[[[0.0, 1.0, 1.0, 0.0]]]])
+    return e, s, torch.ones(1, 1)
+
+
+class TestRankingLoss:
+    def test_hand_worked_value(self) -> None:
+        e, s, w = _line()
+        r = torch.tensor([[[0.2, 0.5, -0.3, 9.0]]])
+        # R_E = (0.2 + 0.5) / 2, R_S = (0.5 − 0.3) / 2 (per expert cell), d = (R_S − R_E) / τ = −0.25 / 0.5
+        want = math.log1p(math.exp(-0.5))
+        assert float(counterfactual_ranking_loss(r, e, s, w, temperature=0.5)) == pytest.approx(want, rel=1e-6)
+
+    def test_gradient_raises_the_expert_lowers_the_candidate_and_ignores_shared_cells(self) -> None:
+        e, s, w = _line()
+        r = torch.zeros(1, 1, 4, requires_grad=True)
+        counterfactual_ranking_loss(r, e, s, w, temperature=1.0).backward()
+        g = r.grad[0, 0]
+        sig = 1.0 / (1.0 + math.exp(0.0))  # σ(0) at r = 0
+        assert g.tolist() == pytest.approx([-sig / 2, 0.0, sig / 2, 0.0], abs=1e-7)  # descent raises cell 0, lowers 2
+
+    def test_an_ordered_pair_stops_pushing(self) -> None:
+        e, s, w = _line()
+        close = torch.tensor([[[0.0, 0.0, -0.1, 0.0]]], requires_grad=True)
+        far = torch.tensor([[[0.0, 0.0, -3.0, 0.0]]], requires_grad=True)
+        for r in (close, far):
+            counterfactual_ranking_loss(r, e, s, w, temperature=0.1).backward()
+        assert float(far.grad.abs().max()) < 1e-5 < float(close.grad.abs().max())
+
+    def test_padding_and_weights(self) -> None:
+        e, s, w = _line()
+        r = torch.tensor([[[0.3, 0.1, 0.4, 0.0]]])
+        one = counterfactual_ranking_loss(r, e, s, w)
+        padded = counterfactual_ranking_loss(r, e, torch.cat([s, torch.ones_like(s)], 1), torch.tensor([[1.0, 0.0]]))
+        assert float(padded) == pytest.approx(float(one))  # a zero-weight slot changes nothing
+        half = counterfactual_ranking_loss(r, e, s, torch.tensor([[0.5]]))
+        assert float(half) == pytest.approx(0.5 * float(one))
+        none = counterfactual_ranking_loss(r, e, torch.zeros_like(s), torch.zeros(1, 1))
+        assert float(none) == 0.0
+
+    def test_mask_hides_cells(self) -> None:
+        e, s, w = _line()
+        r = torch.tensor([[[0.0, 0.0, 5.0, 0.0]]], requires_grad=True)
+        mask = torch.tensor([[1.0, 1.0, 0.0, 1.0]])
+        loss = counterfactual_ranking_loss(r, e, s, w, mask=mask, temperature=1.0)
+        assert float(loss.detach()) == pytest.approx(math.log(2.0))  # the candidate's only own cell is masked: a tie
+        loss.backward()
+        assert float(r.grad[0, 0, 2]) == 0.0
+
+    def test_exceptions(self) -> None:
+        e, s, w = _line()
+        r = torch.zeros(1, 1, 4)
+        with pytest.raises(ValueError, match="temperature"):
+            counterfactual_ranking_loss(r, e, s, w, temperature=0.0)
+        with pytest.raises(ValueError, match="cf_paths"):
+            counterfactual_ranking_loss(r, e, s[0], w)
+        with pytest.raises(ValueError, match="cf_weights"):
+            counterfactual_ranking_loss(r, e, s, torch.ones(1, 2))
+        with pytest.raises(ValueError, match="cf_rank_temperature"):
+            IrlConfig(cf_rank_temperature=-1.0)
+        with pytest.raises(ValueError, match="cf_rank_weight"):
+            IrlConfig(cf_rank_weight=-1.0)
+
+
+class TestRankingData:
+    def test_paths_from_the_store(self, street_demos, tmp_path) -> None:
+        store = AnnotationStore(tmp_path)
+        w = street_demos.windows[2]
+        left, right = w.path_ego + [0.0, 1.0], w.path_ego + [0.0, -1.0]
+        store.save(Annotation(w.sequence, w.frame, (w.path_ego, left, right), np.array([GOOD, BAD, BAD]),
+                              reasons=((), ("costly",), ("road",))))  # fmt: skip
+        paths, weights = counterfactual_paths(street_demos, store, reason_weights={"costly": 0.25})
+        H, W = street_demos.grid.shape
+        assert paths.shape == (len(street_demos), 2, H, W) and paths.dtype == torch.bool
+        assert weights[2].tolist() == [0.25, 1.0] and float(weights[[0, 1, 3, 4, 5]].abs().sum()) == 0
+        assert paths[2, 0].nonzero()[:, 1].unique().tolist() == [11]  # 1 m to the left of column 16
+        assert not bool(paths[[0, 1, 3, 4, 5]].any())
+        dropped, wd = counterfactual_paths(street_demos, store, reason_weights={"costly": 0.0})
+        assert dropped.shape[1] == 1 and wd[2].tolist() == [1.0]  # a zero-weight rejection is left out
+
+    def test_ranking_term_trains_the_candidate_down(self, street_demos, tmp_path) -> None:
+        """The same data, the same seed: with the ranking term the rejected candidate ends cheaper relative to
+        the expert than without it."""
+        store = AnnotationStore(tmp_path)
+        for k in (1, 3, 4):
+            w = street_demos.windows[k]
+            store.save(Annotation(w.sequence, w.frame, (w.path_ego, w.path_ego + [0.0, 1.0]), np.array([GOOD, BAD])))
+        paths, weights = counterfactual_paths(street_demos, store)
+        irl = IrlConfig(epochs=3, batch_size=3, vi_iters=40, horizon=25, lr=3e-3)
+        gaps = []
+        for rank_w in (0.0, 5.0):
+            cfg = dataclasses.replace(irl, cf_rank_weight=rank_w)
+            res = train_reward_model(street_demos, cfg, TINY, generator=torch.Generator().manual_seed(0),
+                                     cf_paths=paths, cf_weights=weights)  # fmt: skip
+            with torch.no_grad():
+                r = res.model(street_demos.features)
+            e = (street_demos.expert_visits > 0).float()
+            s = paths.float().sum(1)
+            gap = [float((r[k] * e[k]).sum() / e[k].sum() - (r[k] * s[k]).sum() / s[k].sum()) for k in (1, 3, 4)]
+            gaps.append(np.mean(gap))
+            if rank_w > 0:
+                assert "rank_loss" in res.history[-1] and res.history[-1]["rank_loss"] < res.history[0]["rank_loss"]
+        assert gaps[1] > gaps[0]
+
+    def test_train_checks_the_shapes(self, street_demos) -> None:
+        with pytest.raises(ValueError, match="go together"):
+            train_reward_model(street_demos, IrlConfig(epochs=0), TINY, generator=torch.Generator(),
+                               cf_paths=torch.zeros(len(street_demos), 1, 2, 2, dtype=torch.bool))  # fmt: skip
+        with pytest.raises(ValueError, match="cf_paths must be"):
+            train_reward_model(street_demos, IrlConfig(epochs=0), TINY, generator=torch.Generator(),
+                               cf_paths=torch.zeros(len(street_demos), 1, 2, 2, dtype=torch.bool),
+                               cf_weights=torch.zeros(len(street_demos), 1))  # fmt: skip
+
+    def test_active_loop_builds_the_paths_when_the_term_is_on(self, street_demos, street_crop, tmp_path) -> None:
+        base = get_reward_preset("lab", quick=True)
+        cfg = dataclasses.replace(
+            base, msfcn=TINY, irl=IrlConfig(epochs=1, batch_size=3, vi_iters=40, horizon=25, cf_rank_weight=1.0),
+            active=dataclasses.replace(base.active, rounds=1, phase1_epochs=1, phase3_epochs=1, select_hausdorff_m=-1.0,
+                                       max_selected=3),
+        )  # fmt: skip
+        res = run_active_learning(street_demos, cfg, AnnotationStore(tmp_path / "s"), generator=torch.Generator().manual_seed(0),
+                                  rng=np.random.default_rng(0), world_of=lambda a: street_crop)  # fmt: skip
+        hist = res.rounds[0].train.history
+        assert "rank_loss" in hist[-1] and "rank_loss" not in res.phase1.history[-1]
