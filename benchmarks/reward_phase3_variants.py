@@ -70,6 +70,8 @@ def main() -> None:
     ap.add_argument("--rank-weight", type=float, default=None,
                     help="IrlConfig.cf_rank_weight: per-trajectory ranking term on the rejected candidates (default: the preset's)")
     ap.add_argument("--rank-temperature", type=float, default=None, help="IrlConfig.cf_rank_temperature (default: the preset's)")
+    ap.add_argument("--rank-between", type=float, default=None,
+                    help="IrlConfig.cf_rank_between_weight: pairs of rejected candidates ordered by severity (default: the preset's)")
     ap.add_argument("--epochs", type=int, default=4, help="Phase III epochs")
     ap.add_argument("--save", type=Path, default=None, help="write the Phase III checkpoint here")
     ap.add_argument("--out", type=Path, required=True)
@@ -114,18 +116,21 @@ def main() -> None:
         irl3 = dataclasses.replace(irl3, cf_rank_weight=args.rank_weight)
     if args.rank_temperature is not None:
         irl3 = dataclasses.replace(irl3, cf_rank_temperature=args.rank_temperature)
-    paths = weights_k = None
+    if args.rank_between is not None:
+        irl3 = dataclasses.replace(irl3, cf_rank_between_weight=args.rank_between)
+    paths = weights_k = levels = None
     if irl3.cf_rank_weight > 0:
-        paths, weights_k = counterfactual_paths(train, store, reason_weights=weights)
+        paths, weights_k, levels = counterfactual_paths(train, store, reason_weights=weights,
+                                                        reason_levels=dict(cfg.active.reason_levels))  # fmt: skip
     if args.repeat > 1:
         idx = torch.cat([torch.arange(len(train))] + [torch.nonzero(has).flatten()] * (args.repeat - 1))
         train, visits = train.subset(idx.tolist()), visits[idx]
         if paths is not None:
-            paths, weights_k = paths[idx], weights_k[idx]
+            paths, weights_k, levels = paths[idx], weights_k[idx], levels[idx]
     init = args.seed if args.init is None else args.init
     t = time.perf_counter()
     res = train_reward_model(train, irl3, cfg.msfcn, generator=torch.Generator().manual_seed(init), cf_visits=visits,
-                             cf_paths=paths, cf_weights=weights_k, out_dir=args.save)  # fmt: skip
+                             cf_paths=paths, cf_weights=weights_k, cf_levels=levels, out_dir=args.save)  # fmt: skip
     s = _score(predict_reward(res.model, held.features), held, cfg, anns)
     s.update(train_s=time.perf_counter() - t, rho_s=shares)
     args.out.write_text(json.dumps(s, indent=1, default=float))

@@ -171,8 +171,9 @@ def counterfactual_paths(
     store: AnnotationStore,
     *,
     reason_weights: Mapping[str, float] | None = None,
+    reason_levels: Mapping[str, int] | None = None,
     max_paths: int | None = None,
-) -> tuple[Tensor, Tensor]:
+) -> tuple[Tensor, Tensor, Tensor]:
     """Each window's rejected candidates one by one, for the ranking term
     (:func:`~creste_lab.reward.irl.counterfactual_ranking_loss`).
 
@@ -180,36 +181,41 @@ def counterfactual_paths(
         demos: the windows.
         store: their annotations.
         reason_weights: weight per rejection reason, as :func:`counterfactual_visits`.
+        reason_levels: severity per rejection reason (a trajectory's is the largest among its reasons; 1 for
+            an unlisted reason or none); None: every rejection has level 1.
         max_paths: K, the most candidates kept per window (the first ones); None: the largest count.
 
     Returns:
-        ``(paths, weights)``: (N, K, H, W) bool binary rasters (zeros as padding) and (N, K) float32
-        weights (0 for padding).
+        ``(paths, weights, levels)``: (N, K, H, W) bool binary rasters (zeros as padding), (N, K) float32
+        weights (0 for padding) and (N, K) float32 severities.
     """
     N = len(demos)
     H, W = demos.grid.shape
     anns = store.load_many([demos.key(k) for k in range(N)])
-    per: list[list[tuple[np.ndarray, float]]] = []
+    per: list[list[tuple[np.ndarray, float, float]]] = []
     for k in range(N):
         ann = anns.get(demos.key(k))
-        rows: list[tuple[np.ndarray, float]] = []
+        rows: list[tuple[np.ndarray, float, float]] = []
         if ann is not None:
             reasons = ann.reasons if len(ann.reasons) == len(ann.labels) else ((),) * len(ann.labels)
             for t, lab, why in zip(ann.trajectories, ann.labels, reasons):
                 if lab != BAD:
                     continue
                 w = 1.0 if reason_weights is None or not why else max(float(reason_weights.get(r, 1.0)) for r in why)
+                level = max([float((reason_levels or {}).get(r, 1)) for r in why] + [1.0])
                 if w > 0:
-                    rows.append((t, w))
+                    rows.append((t, w, level))
         per.append(rows if max_paths is None else rows[:max_paths])
     K = max([len(r) for r in per] + [1])
     paths = torch.zeros(N, K, H, W, dtype=torch.bool)
     weights = torch.zeros(N, K)
+    levels = torch.ones(N, K)
     for k, rows in enumerate(per):
-        for j, (t, w) in enumerate(rows):
+        for j, (t, w, level) in enumerate(rows):
             paths[k, j] = rasterise_path(t, demos.grid, weighting="binary") > 0
             weights[k, j] = w
-    return paths, weights
+            levels[k, j] = level
+    return paths, weights, levels
 
 
 def run_active_learning(
@@ -257,12 +263,13 @@ def run_active_learning(
         logger.info("round %d: %d selected (%d new), %d windows with bad counterfactuals", i, len(idx), n_new, int(has.sum()))
         irl3 = dataclasses.replace(cfg.irl, alpha=a.phase3_alpha, epochs=a.phase3_epochs)
         init = copy.deepcopy(current).train() if a.phase3_init == "warm" else None
-        paths, weights = (None, None)
+        paths = weights = levels = None
         if irl3.cf_rank_weight > 0:
-            paths, weights = counterfactual_paths(demos, store, reason_weights=dict(a.reason_weights) or None)
+            paths, weights, levels = counterfactual_paths(demos, store, reason_weights=dict(a.reason_weights) or None,
+                                                          reason_levels=dict(a.reason_levels))  # fmt: skip
         train = train_reward_model(demos, irl3, cfg.msfcn, generator=generator, cf_visits=visits, cf_paths=paths,
-                                   cf_weights=weights, encoder=encoder, model=init, out_dir=sub(f"round{i}"),
-                                   progress=progress)  # fmt: skip
+                                   cf_weights=weights, cf_levels=levels, encoder=encoder, model=init,
+                                   out_dir=sub(f"round{i}"), progress=progress)  # fmt: skip
         num_bad = sum(len(ann.bad) for ann in store.load_many([demos.key(k) for k in range(len(demos))]).values())
         result.rounds.append(RoundResult(tuple(demos.key(k) for k in idx.tolist()), dev, num_bad, train))
         current = train.model

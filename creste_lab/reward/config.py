@@ -170,6 +170,9 @@ class IrlConfig:
     (the paper: counterfactuals enter only through ρ_S and α)."""
     cf_rank_temperature: float = 0.1
     """τ of the ranking term, reward per expert cell."""
+    cf_rank_between_weight: float = 0.0
+    """Weight of the ranking term's pairs of rejected candidates of different severity
+    (:attr:`ActiveConfig.reason_levels`); 0 = off."""
     grad_penalty_weight: float = 1.0
     """α_reg of the two-sided gradient penalty (paper 1.0; reference configs 0.01 or 1e−4)."""
     smooth_weight: float = 4.0
@@ -205,7 +208,7 @@ class IrlConfig:
             raise ValueError("IrlConfig: vi_iters, horizon and batch_size must be >= 1 and epochs >= 0")
         if not self.cf_rank_temperature > 0:
             raise ValueError(f"IrlConfig.cf_rank_temperature must be > 0, got {self.cf_rank_temperature}")
-        for name in ("maxent_weight", "cf_rank_weight", "grad_penalty_weight", "smooth_weight", "lr", "weight_decay"):
+        for name in ("maxent_weight", "cf_rank_weight", "cf_rank_between_weight", "grad_penalty_weight", "smooth_weight", "lr", "weight_decay"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"IrlConfig.{name} must be >= 0, got {getattr(self, name)}")
 
@@ -289,6 +292,10 @@ class ActiveConfig:
     reason_weights: tuple[tuple[str, float], ...] = ()
     """Weight of a rejected counterfactual per rejection reason, e.g. ``(("costly", 0.25),)``; empty = every
     rejected trajectory weighs 1, as the reference (:func:`~creste_lab.reward.active.counterfactual_visits`)."""
+    reason_levels: tuple[tuple[str, int], ...] = (("costly", 1), ("road", 2), ("lethal", 2))
+    """Severity of a rejection per reason, for the ranking term's between-candidate pairs
+    (``IrlConfig.cf_rank_between_weight``): a trajectory's level is the largest among its reasons
+    (1 for a reason not listed or none)."""
     cf_expert_margin_cells: int | None = None
     """Leave out of ρ_S the cells within this many cells of the expert's path (0: its own cells; None: keep
     them, as the reference). A candidate branches off the expert, so its raster shares the expert's first

@@ -170,6 +170,8 @@ def counterfactual_ranking_loss(
     *,
     mask: Tensor | None = None,
     temperature: float = 0.1,
+    cf_levels: Tensor | None = None,
+    between_weight: float = 0.0,
 ) -> Tensor:
     """Per-trajectory ranking of the expert over its rejected counterfactuals (Bradley–Terry).
 
@@ -181,6 +183,12 @@ def counterfactual_ranking_loss(
     :func:`irl_visitation_loss`, which pushes down every cell any rejected candidate crosses for as long as
     training lasts.
 
+    With ``cf_levels`` (the operator's severity of each rejection, e.g. 1 for a costly detour, 2 for a road
+    crossing) and ``between_weight > 0``, every pair of rejected candidates of one window with different
+    severities adds ``between_weight · softplus((R_worse − R_better) / τ)``, averaged over those pairs:
+    the operator's reasons order the candidates among themselves, which the expert comparison cannot
+    (every candidate is worse than the expert, a road crossing more so than a grass cut).
+
     Args:
         reward: (B, H, W) reward (with grad).
         expert_visits: (B, H, W) expert visitation (its support is the expert's cells).
@@ -188,6 +196,8 @@ def counterfactual_ranking_loss(
         cf_weights: (B, K) weight of each (0 for padding).
         mask: (H, W) FOV mask, or None for the whole grid.
         temperature: τ, reward per expert cell.
+        cf_levels: (B, K) severity of each rejected candidate (higher is worse), or None.
+        between_weight: weight of the between-candidate pairs (0: expert pairs only).
 
     Returns:
         Scalar loss.
@@ -223,7 +233,19 @@ def counterfactual_ranking_loss(
     w = cf_weights.detach().to(reward.dtype)
     per = (w * torch.nn.functional.softplus((r_k - r_e[:, None]) / temperature)).sum(1)
     count = (w > 0).sum(1).clamp(min=1).to(reward.dtype)
-    return (per / count).mean()
+    loss = per / count
+    if cf_levels is not None and between_weight > 0:
+        if tuple(cf_levels.shape) != tuple(w.shape):
+            raise ValueError(f"counterfactual_ranking_loss: cf_levels {tuple(cf_levels.shape)} must be {tuple(w.shape)}")
+        lv = cf_levels.detach().to(reward.dtype)
+        real = w > 0
+        # pair (i, j): i better (lower severity) than j, both real candidates of the window
+        ordered = (lv[:, :, None] < lv[:, None, :]) & real[:, :, None] & real[:, None, :]
+        diff = (r_k[:, None, :] - r_k[:, :, None]) / temperature  # R_j − R_i
+        pairs = ordered.to(reward.dtype)
+        between = (pairs * torch.nn.functional.softplus(diff)).sum(dim=(1, 2)) / pairs.sum(dim=(1, 2)).clamp(min=1.0)
+        loss = loss + between_weight * between
+    return loss.mean()
 
 
 def gradient_penalty(reward: Tensor, inputs: Tensor, *, mask: Tensor | None = None) -> Tensor:
@@ -364,6 +386,7 @@ def irl_step(
     cf_visits: Tensor | None = None,
     cf_paths: Tensor | None = None,
     cf_weights: Tensor | None = None,
+    cf_levels: Tensor | None = None,
     mask: Tensor | None = None,
 ) -> IrlStep:
     """Forward one batch: reward, soft VI + visitation (no grad), loss with both penalties.
@@ -382,6 +405,7 @@ def irl_step(
         cf_paths: (B, K, H, W) rasters of the rejected candidates for the ranking term
             (:func:`counterfactual_ranking_loss`, weight ``cfg.cf_rank_weight``), or None.
         cf_weights: (B, K) their weights (0 = padding); required with ``cf_paths``.
+        cf_levels: (B, K) their severities for the between-candidate pairs (``cfg.cf_rank_between_weight``), or None.
         mask: (H, W) FOV mask, or None.
 
     Returns:
@@ -401,7 +425,8 @@ def irl_step(
         if cf_weights is None:
             raise ValueError("irl_step: cf_paths needs cf_weights")
         rank = counterfactual_ranking_loss(reward, expert_visits, cf_paths, cf_weights, mask=mask,
-                                           temperature=cfg.cf_rank_temperature)  # fmt: skip
+                                           temperature=cfg.cf_rank_temperature, cf_levels=cf_levels,
+                                           between_weight=cfg.cf_rank_between_weight)  # fmt: skip
         loss = loss + cfg.cf_rank_weight * rank
         rank = rank.detach()
     return IrlStep(loss, vis.detach(), gp.detach(), sm.detach(), reward.detach(), policy, visits, expert_visits, cf_visits,

@@ -74,6 +74,7 @@ def train_reward_model(
     cf_visits: Tensor | None = None,
     cf_paths: Tensor | None = None,
     cf_weights: Tensor | None = None,
+    cf_levels: Tensor | None = None,
     encoder: nn.Module | None = None,
     model: MultiScaleFCN | None = None,
     out_dir: Path | None = None,
@@ -90,6 +91,7 @@ def train_reward_model(
         cf_paths: (N, K, H, W) rasters of each window's rejected candidates for the ranking term
             (``irl.cf_rank_weight``; :func:`~creste_lab.reward.active.counterfactual_paths`), or None.
         cf_weights: (N, K) their weights (0 = padding); required with ``cf_paths``.
+        cf_levels: (N, K) their severities (``irl.cf_rank_between_weight``), or None.
         encoder: optional frozen perceptual encoder applied to ``demos.features`` (eval mode, no grad).
         model: a network to continue training; None builds a fresh one (Xavier init from ``generator``).
         out_dir: where to write ``reward.safetensors``, ``reward.json``, ``metrics.csv`` and the per-epoch
@@ -114,6 +116,8 @@ def train_reward_model(
             raise ValueError(f"cf_paths must be ({N}, K, {H}, {W}), got {tuple(cf_paths.shape)}")
         if tuple(cf_weights.shape) != tuple(cf_paths.shape[:2]):
             raise ValueError(f"cf_weights must be {tuple(cf_paths.shape[:2])}, got {tuple(cf_weights.shape)}")
+        if cf_levels is not None and tuple(cf_levels.shape) != tuple(cf_paths.shape[:2]):
+            raise ValueError(f"cf_levels must be {tuple(cf_paths.shape[:2])}, got {tuple(cf_levels.shape)}")
     if encoder is not None:
         encoder.eval()
         for p in encoder.parameters():
@@ -130,7 +134,7 @@ def train_reward_model(
     start_epoch = 0
     state_path = None if out_dir is None else Path(out_dir) / STATE_FILE
     data_key = _fingerprint(demos.expert_visits, cf_visits, demos.features[:: max(1, N // 64)],
-                            *(() if cf_paths is None else (cf_paths.float().sum(1), cf_weights)))  # fmt: skip
+                            *(() if cf_paths is None else (cf_paths.float().sum(1), cf_weights, cf_levels)))  # fmt: skip
     if state_path is not None and state_path.exists():
         start_epoch, history = _resume(state_path, model, opt, sched, generator, irl, N, data_key)
         logger.info("train_reward_model: resuming %s at epoch %d of %d", state_path, start_epoch, irl.epochs)
@@ -154,7 +158,8 @@ def train_reward_model(
             paths = None if cf_paths is None else (cf_paths[idx], cf_weights[idx])
             step = irl_step(model, x, demos.expert_visits[idx], demos.start_cells[idx], demos.goal_cells[idx], irl,
                             cf_visits=cf, cf_paths=None if paths is None else paths[0],
-                            cf_weights=None if paths is None else paths[1], mask=mask)  # fmt: skip
+                            cf_weights=None if paths is None else paths[1],
+                            cf_levels=None if paths is None or cf_levels is None else cf_levels[idx], mask=mask)  # fmt: skip
             opt.zero_grad(set_to_none=True)
             step.loss.backward()
             opt.step()

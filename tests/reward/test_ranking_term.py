@@ -69,6 +69,27 @@ class TestRankingLoss:
         loss.backward()
         assert float(r.grad[0, 0, 2]) == 0.0
 
+    def test_between_pairs_follow_the_severity(self) -> None:
+        e = torch.tensor([[[1.0, 0.0, 0.0, 0.0]]])
+        s = torch.tensor([[[[0.0, 1.0, 0.0, 0.0]], [[0.0, 0.0, 1.0, 0.0]]]])  # a costly cut (cell 1), a road crossing (2)
+        w = torch.ones(1, 2)
+        lv = torch.tensor([[1.0, 2.0]])
+        r = torch.tensor([[[0.0, -1.0, -1.0, 0.0]]], requires_grad=True)
+        base = counterfactual_ranking_loss(r, e, s, w, temperature=1.0)
+        both = counterfactual_ranking_loss(r, e, s, w, temperature=1.0, cf_levels=lv, between_weight=0.5)
+        # expert pairs: mean of softplus(−1) twice; one between pair, R_road − R_costly = 0: 0.5 · log 2
+        assert float(base.detach()) == pytest.approx(math.log1p(math.exp(-1.0)))
+        assert float(both.detach()) == pytest.approx(float(base.detach()) + 0.5 * math.log(2.0))
+        both.backward()
+        assert float(r.grad[0, 0, 2]) > 0 > float(r.grad[0, 0, 1])  # descent lowers the road below the grass cut
+        same = counterfactual_ranking_loss(r, e, s, w, temperature=1.0, cf_levels=torch.ones(1, 2), between_weight=0.5)
+        assert float(same.detach()) == pytest.approx(float(base.detach()))  # equal severities make no pair
+        pad = counterfactual_ranking_loss(r, e, s, torch.tensor([[1.0, 0.0]]), temperature=1.0, cf_levels=lv,
+                                          between_weight=0.5)  # fmt: skip
+        assert float(pad.detach()) == pytest.approx(math.log1p(math.exp(-1.0)))  # padding makes no pair
+        with pytest.raises(ValueError, match="cf_levels"):
+            counterfactual_ranking_loss(r, e, s, w, cf_levels=torch.ones(1, 3), between_weight=1.0)
+
     def test_exceptions(self) -> None:
         e, s, w = _line()
         r = torch.zeros(1, 1, 4)
@@ -91,13 +112,15 @@ class TestRankingData:
         left, right = w.path_ego + [0.0, 1.0], w.path_ego + [0.0, -1.0]
         store.save(Annotation(w.sequence, w.frame, (w.path_ego, left, right), np.array([GOOD, BAD, BAD]),
                               reasons=((), ("costly",), ("road",))))  # fmt: skip
-        paths, weights = counterfactual_paths(street_demos, store, reason_weights={"costly": 0.25})
+        paths, weights, levels = counterfactual_paths(street_demos, store, reason_weights={"costly": 0.25},
+                                                      reason_levels={"costly": 1, "road": 2})  # fmt: skip
         H, W = street_demos.grid.shape
         assert paths.shape == (len(street_demos), 2, H, W) and paths.dtype == torch.bool
         assert weights[2].tolist() == [0.25, 1.0] and float(weights[[0, 1, 3, 4, 5]].abs().sum()) == 0
+        assert levels[2].tolist() == [1.0, 2.0]
         assert paths[2, 0].nonzero()[:, 1].unique().tolist() == [11]  # 1 m to the left of column 16
         assert not bool(paths[[0, 1, 3, 4, 5]].any())
-        dropped, wd = counterfactual_paths(street_demos, store, reason_weights={"costly": 0.0})
+        dropped, wd, _ = counterfactual_paths(street_demos, store, reason_weights={"costly": 0.0})
         assert dropped.shape[1] == 1 and wd[2].tolist() == [1.0]  # a zero-weight rejection is left out
 
     def test_ranking_term_trains_the_candidate_down(self, street_demos, tmp_path) -> None:
@@ -107,7 +130,7 @@ class TestRankingData:
         for k in (1, 3, 4):
             w = street_demos.windows[k]
             store.save(Annotation(w.sequence, w.frame, (w.path_ego, w.path_ego + [0.0, 1.0]), np.array([GOOD, BAD])))
-        paths, weights = counterfactual_paths(street_demos, store)
+        paths, weights, _ = counterfactual_paths(street_demos, store)
         irl = IrlConfig(epochs=3, batch_size=3, vi_iters=40, horizon=25, lr=3e-3)
         gaps = []
         for rank_w in (0.0, 5.0):
