@@ -2,15 +2,27 @@
 
 ``python benchmarks/run.py [--presets lab paper] [--threads 2] [--repeats 5] [--no-compile] [--compile-presets lab] [--json F]``
 
+It prints the machine first (CPU model, the flags that matter — AVX-512, VNNI, bf16, AMX — torch's CPU
+kernel level, CUDA) and this machine's convolution peak with the run's thread count: the fp32 GFLOP/s of
+one large 3×3 convolution (128 → 128 channels on 64 × 64, the faster of NCHW and NHWC), and the bf16 one
+where the CPU has bf16 units.
+
 For each preset it builds the runtime chain (:class:`creste_lab.runtime.CrestePipeline`) on one real
 frame of the embedded world (the bundled sample for ``lab``, one live render for ``paper``) and times
 each stage (preprocess, perception, reward, cost, plan) as the median of ``--repeats`` frames, in:
 
 - fp32 eager (the baseline of every ratio);
-- bf16 autocast (the AMX units of these CPUs);
+- fp32 + channels-last;
+- bf16 autocast (fast only with bf16 units: AMX or AVX-512-BF16);
 - bf16 + channels-last;
+- ``auto`` (the default: the start-up probe of :mod:`creste_lab.runtime.precision` picks one of the
+  above; the row names its choice and the probe's time);
 - ``torch.compile`` of the CNN trunk and the reward (fp32, and bf16 + channels-last), when the
   compiler works here.
+
+Each row also gives the convolutions' share of the machine's peak: the chain's convolution FLOPs per
+frame (``torch.utils.flop_counter``, perception + reward) over the perception + reward time, divided by
+the fp32 peak (bf16 rows on AMX machines can exceed 100 % of it).
 
 Then the fast kernels against their references, in the same run: the expected-depth soft splat
 (vectorised vs the per-point loop reference), and soft value iteration (vectorised vs the per-state
@@ -24,10 +36,12 @@ within one run are what to compare.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import dataclasses
 import json
 import statistics
+import time
 
 import numpy as np
 import torch
@@ -40,6 +54,7 @@ from creste_lab.encoder.model import CresteEncoder
 from creste_lab.reward.config import get_reward_preset
 from creste_lab.reward.msfcn import MultiScaleFCN
 from creste_lab.runtime.pipeline import STAGES, CrestePipeline, RuntimeConfig
+from creste_lab.runtime.precision import clear_cache, machine_info
 
 
 def _frame(preset: str):
@@ -82,23 +97,62 @@ def _time_chain(pipe: CrestePipeline, frame, repeats: int, warmup: int) -> dict[
     return out
 
 
+def conv_peak_gflops(dtype: torch.dtype = torch.float32, repeats: int = 5) -> float:
+    """GFLOP/s of one large 3×3 convolution (1 × 128 × 64 × 64 → 128 channels), the faster memory format.
+
+    2 · C_in · C_out · 9 · H · W FLOPs (one multiply-add = 2); a compute-bound shape, so its rate is close
+    to what the machine's convolution kernels can reach with the current thread count.
+    """
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(1, 128, 64, 64, generator=g)
+    conv = torch.nn.Conv2d(128, 128, 3, padding=1, bias=False).eval()
+    flops = 2 * 128 * 128 * 9 * 64 * 64
+    best = 0.0
+    for fmt in (torch.contiguous_format, torch.channels_last):
+        c, xi = copy.deepcopy(conv).to(memory_format=fmt), x.contiguous(memory_format=fmt)
+        ctx = torch.autocast("cpu", dtype=torch.bfloat16) if dtype == torch.bfloat16 else contextlib.nullcontext()
+        with torch.inference_mode(), ctx:
+            best = max(best, flops / median_time_s(lambda: c(xi), repeats) / 1e9)
+    return best
+
+
+def conv_flops(pipe: CrestePipeline, frame) -> float:
+    """Convolution FLOPs of one frame's perception + reward (fp32; 2 per multiply-add)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    inputs = pipe.preprocess(frame)
+    with FlopCounterMode(display=False) as fc, torch.inference_mode():
+        pipe.reward(pipe.perceive(*inputs))
+    return float(sum(n for op, n in fc.get_flop_counts()["Global"].items() if "convolution" in str(op)))
+
+
 def chain_table(preset: str, repeats: int, compile_ok: bool) -> list[dict]:
     frame = _frame(preset)
     enc, contract, reward, pc, what = _models(preset, frame)
-    variants = [("fp32 eager", RuntimeConfig()), ("bf16", RuntimeConfig(precision="bf16")),
-                ("bf16 + channels-last", RuntimeConfig(precision="bf16", channels_last=True))]  # fmt: skip
+    variants = [("fp32 eager", RuntimeConfig(precision="fp32")), ("fp32 + channels-last", RuntimeConfig(precision="fp32", channels_last=True)),
+                ("bf16", RuntimeConfig(precision="bf16")), ("bf16 + channels-last", RuntimeConfig(precision="bf16", channels_last=True)),
+                ("auto", RuntimeConfig(precision="auto"))]  # fmt: skip
     if compile_ok:
-        variants += [("fp32 compiled", RuntimeConfig(compile=True)),
+        variants += [("fp32 compiled", RuntimeConfig(precision="fp32", compile=True)),
                      ("bf16 + cl compiled", RuntimeConfig(precision="bf16", channels_last=True, compile=True))]  # fmt: skip
     rows = []
+    flops = None
     for name, rc in variants:
+        clear_cache()  # the auto row probes in this run
+        t0 = time.perf_counter()
         pipe = CrestePipeline(copy.deepcopy(enc), contract, copy.deepcopy(reward), pc, rc)
+        build_s = time.perf_counter() - t0
+        if flops is None:
+            flops = conv_flops(pipe, frame)
+        if rc.precision == "auto":
+            name = f"auto → {pipe.precision.name}"
         try:
             t = _time_chain(pipe, frame, repeats, warmup=3 if rc.compile else 1)
         except Exception as e:  # a compiler failure is reported, not fatal
             print(f"  {preset} {name}: failed ({type(e).__name__}: {str(e).splitlines()[0][:120]})")
             continue
-        rows.append({"preset": preset, "variant": name, "weights": what, **t})
+        rows.append({"preset": preset, "variant": name, "weights": what, "conv_gflop": flops / 1e9, "build_s": build_s,
+                     "precision": pipe.precision.to_dict(), **t})  # fmt: skip
     return rows
 
 
@@ -145,23 +199,40 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     compile_ok = (not args.no_compile) and _compile_works()
+    info = machine_info()
     print(f"threads {args.threads}, repeats {args.repeats}, torch {torch.__version__}")
+    print(f"CPU {info.cpu_model}; flags {info.shown_flags}; torch CPU capability {info.capability}; CUDA {info.cuda_device or 'none'}")
+    peak = conv_peak_gflops(torch.float32, args.repeats)
+    peak_bf16 = conv_peak_gflops(torch.bfloat16, args.repeats) if info.bf16_hardware else None
+    print(f"convolution peak (3×3, 128 → 128 ch, 64², threads {args.threads}): fp32 {peak:.1f} GFLOP/s"
+          + (f", bf16 {peak_bf16:.1f} GFLOP/s" if peak_bf16 else " (bf16 not measured: no bf16 units)"))  # fmt: skip
     chain: list[dict] = []
     for p in args.presets:
         chain += chain_table(p, args.repeats, compile_ok and p in args.compile_presets)
-    hdr = f"{'preset':6} {'variant':22} " + " ".join(f"{s:>10}" for s in (*STAGES, "total")) + f" {'Hz':>7} {'× fp32':>7}"
-    print("\nstage latency, ms (median)\n" + hdr)
+    for r in chain:
+        r["conv_gflops"] = r["conv_gflop"] / ((r["perception"] + r["reward"]) / 1e3)
+        r["fraction_of_fp32_peak"] = r["conv_gflops"] / peak
+    hdr = (f"{'preset':6} {'variant':30} " + " ".join(f"{s:>10}" for s in (*STAGES, "total"))
+           + f" {'Hz':>7} {'× fp32':>7} {'GFLOP/s':>8} {'% peak':>7}")  # fmt: skip
+    print("\nstage latency, ms (median); GFLOP/s = conv FLOPs / (perception + reward); % of the fp32 conv peak\n" + hdr)
     for r in chain:
         base = next(b for b in chain if b["preset"] == r["preset"] and b["variant"] == "fp32 eager")
-        print(f"{r['preset']:6} {r['variant']:22} " + " ".join(f"{r[s]:10.2f}" for s in (*STAGES, "total"))
-              + f" {1e3 / r['total']:7.2f} {base['total'] / r['total']:7.2f}")  # fmt: skip
+        print(f"{r['preset']:6} {r['variant']:30} " + " ".join(f"{r[s]:10.2f}" for s in (*STAGES, "total"))
+              + f" {1e3 / r['total']:7.2f} {base['total'] / r['total']:7.2f} {r['conv_gflops']:8.1f} {100 * r['fraction_of_fp32_peak']:6.1f}%")  # fmt: skip
+    for p in args.presets:
+        auto = next((r for r in chain if r["preset"] == p and r["variant"].startswith("auto")), None)
+        if auto is not None:
+            ms = ", ".join(f"{n} {v:.0f} ms" for n, v in auto["precision"]["frame_ms"].items())
+            print(f"{p}: {auto['conv_gflop']:.2f} GFLOP of convolutions per frame; auto's start-up probe took "
+                  f"{auto['build_s']:.2f} s (build included; probe frames: {ms})")  # fmt: skip
     kern = kernel_table(args.repeats)
     print("\nfast kernels vs references, ms")
     for k in kern:
         print(f"  {k['kernel']:62} fast {k['fast_ms']:9.2f}  reference {k['reference_ms']:10.2f}  ×{k['reference_ms'] / k['fast_ms']:,.0f}")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"threads": args.threads, "chain": chain, "kernels": kern}, f, indent=1)
+            json.dump({"threads": args.threads, "machine": info.summary(), "conv_peak_gflops": {"fp32": peak, "bf16": peak_bf16},
+                       "chain": chain, "kernels": kern}, f, indent=1)  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -190,13 +190,13 @@ def _reward_stage(root: Path, seq: str, encoder_dir: Path, reward_dirs: dict[str
     from creste_lab.reward.demos import sequence_demo_set
     from creste_lab.reward.evaluate import evaluate_reward
     from creste_lab.reward.train import load_checkpoint, predict_reward
-    from creste_lab.runtime.pipeline import CrestePipeline
+    from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
     from creste_lab.runtime.weights import encoder_window_features, train_runtime_reward
     from creste_lab.sim.groundtruth import load_ground_truth
 
     every = 8 if quick else 4
     rep = train_runtime_reward(encoder_dir, [(root, seq)], out / "reward", every=every, quick=True, progress=False)
-    pipe = CrestePipeline.from_exports(encoder_dir, None)
+    pipe = CrestePipeline.from_exports(encoder_dir, None, RuntimeConfig(precision="fp32"))  # the features the reward was trained on
     demos = sequence_demo_set(root, seq, every=every, features=encoder_window_features(pipe, root, seq))
     store = AnnotationStore(out / "reward" / "annotations")
     anns = store.load_many([demos.key(k) for k in range(len(demos))])
@@ -243,7 +243,7 @@ def _runtime_stage(root: Path, seq: str, encoder_dir: Path, reward_dir: Path, ou
 
     from creste_lab.sim.groundtruth import load_ground_truth
 
-    pipe = CrestePipeline.from_exports(encoder_dir, reward_dir, RuntimeConfig(precision="bf16", channels_last=True))
+    pipe = CrestePipeline.from_exports(encoder_dir, reward_dir, RuntimeConfig(precision="auto"))
     # The carrot follows the drive's planned route (the sample records only its first metres of it).
     route = load_ground_truth(root, seq).expert_xy_m
     rep = run_stream(itertools.islice(coda_frames(root, [seq]), max_frames), pipe, out / "run",
@@ -268,7 +268,7 @@ def _runtime_stage(root: Path, seq: str, encoder_dir: Path, reward_dir: Path, ou
     ax.legend(fontsize=8, loc="lower left")
     ax.set_xlabel("lateral, m (right of the robot →)")
     ax.set_ylabel("forward, m")
-    ax.set_title(f"runtime cost map (frame {last.stem}, bf16): {rep.frame_rate_hz:.1f} Hz over {rep.processed} frames", fontsize=9)
+    ax.set_title(f"runtime cost map (frame {last.stem}, {pipe.precision.name}): {rep.frame_rate_hz:.1f} Hz over {rep.processed} frames", fontsize=9)
     figs["runtime"] = _save(fig, out / "runtime.png")
     return pipe
 
@@ -382,7 +382,7 @@ def run_demo(out_dir: str | Path = "creste_lab_outputs/demo", *, data_root: str 
             if pipe is None:
                 from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
 
-                pipe = CrestePipeline.from_exports(enc_dir, rew["shipped (CF)"], RuntimeConfig(precision="bf16", channels_last=True))
+                pipe = CrestePipeline.from_exports(enc_dir, rew["shipped (CF)"], RuntimeConfig(precision="auto"))
             _mission_stage(root, seq, pipe, out, 12.0 if quick else 60.0, figs, summary)
         else:
             raise ValueError(f"run_demo: unknown stage {st!r}")

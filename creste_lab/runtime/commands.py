@@ -19,7 +19,7 @@ def run(
     encoder: Path | None = None,
     reward: Path | None = None,
     device: str = "cpu",
-    precision: Literal["fp32", "bf16"] = "fp32",
+    precision: Literal["auto", "fp32", "bf16"] = "auto",
     channels_last: bool = False,
     compile: bool = False,
     threads: int | None = None,
@@ -43,8 +43,9 @@ def run(
         encoder: an encoder export folder (default: the shipped lab weights).
         reward: a reward checkpoint folder trained on that encoder (default: the shipped lab weights).
         device: ``cpu`` or ``cuda``.
-        precision: ``fp32`` or ``bf16``.
-        channels_last: NHWC convolutions.
+        precision: ``auto`` (time fp32, fp32 channels-last and, where the CPU has bf16 units, bf16 on a
+            synthetic frame at start-up and run the fastest), ``fp32`` or ``bf16``.
+        channels_last: NHWC convolutions (with ``auto`` the start-up probe decides).
         compile: ``torch.compile`` the CNN trunk and the reward.
         threads: torch threads (default: torch's).
         sequences: only these sequences (``coda``).
@@ -108,7 +109,7 @@ def run(
     for name, s in rep.latency_ms.items():
         print(f"{name:>12}: median {s['median']:8.2f} ms   p90 {s['p90']:8.2f} ms")
     rate = f"{rep.frame_rate_hz:.2f} Hz" if rep.processed else "n/a (no frame processed)"
-    print(f"{'rate':>12}: {rate} ({precision}, {device})")
+    print(f"{'rate':>12}: {rate} ({pipe.precision.name}{' (auto)' if precision == 'auto' else ''}, {device})")
 
 
 def train_runtime_weights(

@@ -20,15 +20,20 @@ A frame whose model output (the reward, downstream of ``y_bev``) holds NaN or in
 corrupted weights — is not planned on: its command is a stop (mode ``"stop"``, v = ω = 0), logged and kept in
 :attr:`FrameResult.fault` (the cost map would otherwise read the NaN cells as merely unknown).
 
-Precision ``bf16`` runs stages 2–3 under ``torch.autocast(dtype=bfloat16)`` (the AMX units of these CPUs);
-``channels_last`` converts the convolutional models and inputs; ``compile`` wraps them with
-``torch.compile`` (falling back to eager, with a warning, where the compiler is unavailable).
+Precision ``auto`` (the default) times fp32, fp32 channels-last and — only where the CPU has bf16 units
+or on CUDA — bf16 + channels-last on a synthetic frame when the pipeline is built, and runs the fastest
+(:mod:`creste_lab.runtime.precision`; never one slower than fp32 eager; cached per process). ``bf16`` runs
+stages 2–3 under ``torch.autocast(dtype=bfloat16)`` (fast with AMX, several times slower than fp32 on
+CPUs without bf16 units); ``channels_last`` converts the convolutional models and inputs;
+``compile`` wraps them with ``torch.compile`` (falling back to eager, with a warning, where the compiler is
+unavailable).
 Every stage's wall time is recorded per frame (:class:`FrameResult.latency_ms`).
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
 import time
@@ -42,6 +47,7 @@ from creste_lab.config import PipelineConfig
 from creste_lab.geometry import BevGrid
 from creste_lab.planning.navigator import CostMap, NavCommand, NavigatorConfig, plan_step, reward_to_cost
 from creste_lab.runtime.contract import ContractError, check_frame
+from creste_lab.runtime.precision import PRECISIONS, Candidate, PrecisionChoice, resolve_precision, time_per_call
 from creste_lab.sim.cost import OBSTACLE_HEIGHT_M
 from creste_lab.types import SensorFrame
 
@@ -59,10 +65,11 @@ class RuntimeConfig:
 
     device: str = "cpu"
     """``"cpu"`` or ``"cuda"`` (``"cuda:N"``)."""
-    precision: str = "fp32"
-    """``"fp32"`` or ``"bf16"`` (autocast of perception and reward)."""
+    precision: str = "auto"
+    """``"auto"`` (time the settings this machine supports when the pipeline is built, run the fastest),
+    ``"fp32"`` or ``"bf16"`` (autocast of perception and reward)."""
     channels_last: bool = False
-    """NHWC memory format for the convolutional models."""
+    """NHWC memory format for the convolutional models (with ``"auto"`` the probe decides it instead)."""
     compile: bool = False
     """``torch.compile`` the encoder and the reward network."""
     threads: int | None = None
@@ -77,8 +84,8 @@ class RuntimeConfig:
     """…up to this height (overhangs above the robot are not)."""
 
     def __post_init__(self) -> None:
-        if self.precision not in ("fp32", "bf16"):
-            raise ValueError(f"RuntimeConfig.precision must be 'fp32' or 'bf16', got {self.precision!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"RuntimeConfig.precision must be one of {list(PRECISIONS)}, got {self.precision!r}")
         if not (self.device == "cpu" or self.device.startswith("cuda")):
             raise ValueError(f"RuntimeConfig.device must be 'cpu' or 'cuda[:N]', got {self.device!r}")
         if not 0 < self.max_cost <= 1:
@@ -164,6 +171,10 @@ class CrestePipeline:
         config: runtime settings.
         navigator: planner settings.
         contract_path: the ``contract.json`` the contract came from, named in contract errors.
+
+    With ``precision="auto"`` the constructor times the candidate settings (1.2–1.5 s for the ``lab`` chain on
+    one core; once per process for the same models) and :attr:`config` then holds the chosen precision and
+    memory format; :attr:`precision` records the request and the measurements.
     """
 
     def __init__(self, encoder: torch.nn.Module, contract: dict, reward: torch.nn.Module | None, pipeline: PipelineConfig,
@@ -184,9 +195,22 @@ class CrestePipeline:
                 f"the reward network reads {reward.in_channels} channels but the encoder's y_bev has {n_out} "
                 f"({contract['outputs']['y_bev'][0]}…): train the reward on this encoder's output"
             )
-        fmt = torch.channels_last if config.channels_last else torch.contiguous_format
-        self.encoder = encoder.eval().to(self.device, memory_format=fmt)
-        self.reward_net = None if reward is None else reward.eval().to(self.device, memory_format=fmt)
+        self.encoder = encoder.eval().to(self.device)
+        self.reward_net = None if reward is None else reward.eval().to(self.device)
+        self.fov = self.spec.fov_mask()
+        self.arcs = make_arcs(navigator.arcs)
+        cam = pipeline.camera
+        self._rgb = torch.zeros(1, 3, cam.height_px, cam.width_px, device=self.device)
+        self._depth = torch.zeros(1, 1, cam.height_px, cam.width_px, device=self.device)
+        self._p2p = torch.zeros(1, 4, 4, device=self.device)
+        self._p2p_key: bytes | None = None
+        if config.precision == "auto" and config.channels_last:
+            log.warning("RuntimeConfig: channels_last=True is ignored with precision 'auto' (the probe decides); give a precision to force it")
+        auto = config.precision == "auto"
+        self.precision: PrecisionChoice = resolve_precision(config.precision, config.channels_last, probe=self._probe, device=config.device,
+                                                            key=self._probe_key() if auto else None)  # fmt: skip
+        """What runs (``auto`` resolved) and the probe's measurements; :attr:`config` holds the resolved values."""
+        self._use(self.precision.precision, self.precision.channels_last)
         if config.compile:
             # In place (``nn.Module.compile``): the CNN trunk and the reward; the splat's sparse ops stay eager.
             try:
@@ -195,13 +219,46 @@ class CrestePipeline:
                     self.reward_net.compile()
             except Exception as e:  # pragma: no cover - depends on the toolchain
                 log.warning("torch.compile unavailable (%s); running eager", e)
-        self.fov = self.spec.fov_mask()
-        self.arcs = make_arcs(navigator.arcs)
-        cam = pipeline.camera
-        self._rgb = torch.zeros(1, 3, cam.height_px, cam.width_px, device=self.device)
-        self._depth = torch.zeros(1, 1, cam.height_px, cam.width_px, device=self.device)
-        self._p2p = torch.zeros(1, 4, 4, device=self.device)
-        self._p2p_key: bytes | None = None
+
+    # ---- precision ------------------------------------------------------------------------
+
+    def _use(self, precision: str, channels_last: bool) -> None:
+        """Run with ``precision`` and memory format from now on (models converted in place)."""
+        self.config = dataclasses.replace(self.config, precision=precision, channels_last=channels_last)
+        fmt = torch.channels_last if channels_last else torch.contiguous_format
+        self.encoder.to(memory_format=fmt)
+        if self.reward_net is not None:
+            self.reward_net.to(memory_format=fmt)
+
+    def _probe_key(self) -> tuple:
+        """What a probe's timing depends on besides the machine: the input size and every parameter's shape."""
+        shapes = [tuple(getattr(p, "shape", ())) for p in self.encoder.state_dict().values()]
+        if self.reward_net is not None:
+            shapes += [(-1,)] + [tuple(getattr(p, "shape", ())) for p in self.reward_net.state_dict().values()]
+        return (tuple(self._rgb.shape), hash(tuple(shapes)))
+
+    def _probe(self, cand: Candidate, give_up_s: float | None) -> float:
+        """Seconds of one frame's perception + reward with ``cand``, on a synthetic frame of the contract's size.
+
+        Random RGB, no LiDAR returns and the export's ``p2p``: the convolutions' cost does not depend on the
+        values, and the splat (the only value-dependent stage) runs in fp32 in every candidate.
+        """
+        self._use(cand.precision, cand.channels_last)
+        g = torch.Generator().manual_seed(0)
+        rgb = torch.rand(tuple(self._rgb.shape), generator=g).to(self.device)
+        depth = torch.zeros_like(self._depth)
+        m = self.contract["p2p"].get("matrix")
+        p2p = torch.tensor(m, dtype=torch.float32, device=self.device)[None] if m is not None else torch.eye(4, device=self.device)[None]
+        if cand.channels_last:
+            rgb, depth = rgb.contiguous(memory_format=torch.channels_last), depth.contiguous(memory_format=torch.channels_last)
+
+        def frame() -> None:
+            y = self.perceive(rgb, depth, p2p)
+            if self.reward_net is not None:
+                self.reward(y)
+
+        sync = torch.cuda.synchronize if self.device.type == "cuda" else None
+        return time_per_call(frame, warmup=1, iters=2, give_up_s=give_up_s, sync=sync)
 
     @classmethod
     def from_exports(cls, encoder_dir: str | Path, reward_dir: str | Path | None, config: RuntimeConfig = RuntimeConfig(),

@@ -94,12 +94,14 @@ class RunReport:
     files: list[Path] = field(default_factory=list)
     source: dict = field(default_factory=dict)
     """Statistics of the source (``run_stream(source_stats=...)``), e.g. a bag's pairing statistics."""
+    precision: dict = field(default_factory=dict)
+    """What the chain ran (:meth:`~creste_lab.runtime.precision.PrecisionChoice.to_dict`: requested, chosen, probe times)."""
 
     def to_dict(self) -> dict:
         """JSON-serialisable summary (a NaN rate is ``null`` with ``frame_rate_note``)."""
         rate = self.frame_rate_hz if math.isfinite(self.frame_rate_hz) else None
         out = {"out_dir": str(self.out_dir), "processed": self.processed, "skipped": self.skipped, "faults": self.faults,
-               "latency_ms": self.latency_ms, "frame_rate_hz": rate}  # fmt: skip
+               "latency_ms": self.latency_ms, "frame_rate_hz": rate, "precision": self.precision}  # fmt: skip
         if rate is None:
             out["frame_rate_note"] = "no frame processed (every item was skipped, or the source was empty)"
         if self.source:
@@ -189,7 +191,7 @@ def run_stream(
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    rep = RunReport(out)
+    rep = RunReport(out, precision=pipeline.precision.to_dict())
     rows: list[dict[str, float]] = []
     csv_rows: list[dict] = []
     prev: SensorFrame | None = None

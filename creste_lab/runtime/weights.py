@@ -35,7 +35,7 @@ from safetensors.torch import save
 
 from creste_lab.data.atomic import atomic_save_json, atomic_write_bytes, atomic_write_text, file_sha256
 from creste_lab.encoder.export import load_safetensors
-from creste_lab.runtime.pipeline import CrestePipeline
+from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
 
 __all__ = ["WEIGHTS_ROOT", "lab_weights", "lab_weight_hashes", "update_lab_hashes", "pack_export", "encoder_window_features",
            "train_runtime_reward", "score_rewards"]
@@ -168,7 +168,8 @@ def train_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str 
     from creste_lab.reward.train import save_checkpoint
 
     out = Path(out_dir)
-    pipe = CrestePipeline.from_exports(encoder_dir, None)  # perception only
+    # Perception only, in fp32 on every machine: the reward's training features do not depend on the CPU.
+    pipe = CrestePipeline.from_exports(encoder_dir, None, RuntimeConfig(precision="fp32"))
     cfg = get_reward_preset(preset, quick=quick)
     if rounds is not None:
         cfg = dataclasses.replace(cfg, active=dataclasses.replace(cfg.active, rounds=rounds))
@@ -223,7 +224,7 @@ def score_rewards(encoder_dir: str | Path, rewards: dict[str, str | Path], pairs
     from creste_lab.reward.train import load_checkpoint, predict_reward
 
     cfg = get_reward_preset(preset)
-    test, worlds = _encoder_demos(CrestePipeline.from_exports(encoder_dir, None), pairs, preset, every)
+    test, worlds = _encoder_demos(CrestePipeline.from_exports(encoder_dir, None, RuntimeConfig(precision="fp32")), pairs, preset, every)
     store = AnnotationStore(store_dir)
     annotate_windows(test, np.arange(len(test)), cfg, store, np.random.default_rng([seed, 99]), world_of=worlds.__getitem__)
     anns = store.load_many([test.key(k) for k in range(len(test))])

@@ -37,7 +37,8 @@ def frames():
 
 @pytest.fixture(scope="module")
 def pipe(exports):
-    return CrestePipeline.from_exports(*exports)
+    # fp32 eager, not the "auto" default: compared with the library's fp32 functions to 1e-5.
+    return CrestePipeline.from_exports(*exports, config=RuntimeConfig(precision="fp32"))
 
 
 def _outputs(out_dir, seq=SAMPLE_SEQUENCE):
@@ -200,7 +201,7 @@ def test_dropped_files_in_a_coda_folder(tmp_path):
 
 def test_bf16_and_channels_last_close_to_fp32(exports, frames):
     """bf16 autocast + channels-last give the fp32 reward to bf16 accuracy."""
-    fp32 = CrestePipeline.from_exports(*exports)
+    fp32 = CrestePipeline.from_exports(*exports, config=RuntimeConfig(precision="fp32"))
     fast = CrestePipeline.from_exports(*exports, config=RuntimeConfig(precision="bf16", channels_last=True))
     a, b = fp32.step(frames[0]), fast.step(frames[0])
     scale = float(np.abs(a.reward).max())
