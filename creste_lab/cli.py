@@ -4,7 +4,7 @@
     creste-lab sim generate [--preset lab ...]  render a sequence of the embedded world (CODa layout)
     creste-lab sim verify DIR                   regenerate DIR from its manifest and compare bytes
     creste-lab sim areas                        list the map areas
-    creste-lab view [--data DIR]                the viser inspector: layers, slider, counterfactual drawing
+    creste-lab view [--data DIR]                the viser inspector: learned layers, slider, counterfactual drawing
     creste-lab labels [DIR]                     label every keyframe (depth, DINOv2 targets, instances, elevation)
     creste-lab evaluate [--out-dir DIR]         closed-loop missions: Table I (areas) and Table III (long mission)
     creste-lab train-encoder --data D --out O   RGB-D encoder, lift-splat, BEV heads (stages 1-2; torchrun-ready)
@@ -66,9 +66,14 @@ def demo(out: Path = Path("creste_lab_outputs/demo"), data: Path | None = None, 
 
 
 def view(
-    data: Path | None = None, sequence: str | None = None, port: int = 8080, store: Path | None = None, annotator: str = "human"
+    data: Path | None = None, sequence: str | None = None, port: int = 8080, store: Path | None = None, annotator: str = "human",
+    encoder: Path | None = None, reward: Path | None = None,
 ) -> None:
-    """Open the viser inspector on a sequence (http://127.0.0.1:PORT): layers, time slider, counterfactual drawing.
+    """Open the viser inspector on a sequence (http://127.0.0.1:PORT): learned BEV layers, time slider, counterfactual drawing.
+
+    With no arguments: the bundled sample, the camera behind the robot, and the layers the shipped lab weights
+    compute per frame (encoder features, elevation, dynamic probability, cost, reward); clicks on the ground
+    draw a counterfactual, and "retrain reward" fine-tunes the reward on what you saved.
 
     Args:
         data: A CODa-layout folder (default: the bundled sample).
@@ -76,14 +81,18 @@ def view(
         port: Port on 127.0.0.1.
         store: Annotation store (default: DATA/counterfactuals; the sample's: creste_lab_outputs/view/counterfactuals).
         annotator: Name recorded with your labels.
+        encoder: Encoder export for the learned layers (default: the shipped lab encoder).
+        reward: Reward checkpoint trained on that encoder (default: the shipped lab reward).
     """
     import time
 
     from creste_lab.data.samples import sample_root
     from creste_lab.viz.inspector import Inspector
 
-    ins = Inspector(data or sample_root(), sequence, store_root=store, port=port, annotator=annotator)
-    print(f"inspector on http://127.0.0.1:{ins.port}  (Ctrl-C to stop)")
+    ins = Inspector(data or sample_root(), sequence, store_root=store, port=port, annotator=annotator, encoder_dir=encoder, reward_dir=reward)
+    print(f"inspector on http://127.0.0.1:{ins.port}  (Ctrl-C to stop); labels go to {ins.store.root}")
+    if ins.learned_note:
+        print(ins.learned_note)
     try:
         while True:
             time.sleep(3600)

@@ -1,15 +1,18 @@
 """Close the loop from the UI: retrain the reward on a sequence with the counterfactuals a person drew.
 
 :func:`~creste_lab.reward.demos.sequence_demo_set` (re-exported here) turns a generated sequence (CODa layout + ``sim_gt``) into reward-training windows
-keyed exactly as the inspector stores annotations — ``(sequence, frame)`` — with ground-truth structured BEV
-inputs from the sequence's world crop. :func:`make_retrain` returns the function the inspector's "retrain"
-button calls: it trains the MS-FCN (Phase III α where the store has bad counterfactuals, plain MaxEnt where it
-has none) and returns a reward layer to show.
+keyed exactly as the inspector stores annotations — ``(sequence, frame)``. :func:`make_retrain` returns the
+function the inspector's "retrain" button calls: it trains the MS-FCN (Phase III α where the store has bad
+counterfactuals, plain MaxEnt where it has none) on the windows of every ``every``-th frame and of every frame
+the store annotates, and returns a reward layer to show. Its inputs are the ground-truth structured BEV of the
+world crop by default, or any per-window features — the inspector's default passes the shipped encoder's
+``y_bev`` and continues training the shipped reward.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -41,31 +44,73 @@ def reward_rgb(reward: np.ndarray, valid: np.ndarray | None = None) -> np.ndarra
 
 
 def make_retrain(root: str | Path, sequence: str, *, preset: str = "lab", epochs: int | None = None, seed: int = 0,
-                 every: int = 5, name: str = "reward (retrained)") -> Callable:  # fmt: skip
-    """The inspector's retrain hook: ``store → {name: BevProvider}`` (trains on every ``every``-th frame's window)."""
-    from creste_lab.reward.active import counterfactual_visits
-    from creste_lab.reward.bev_inputs import world_bev_features
-    from creste_lab.reward.config import get_reward_preset
-    from creste_lab.reward.train import predict_reward, train_reward_model
-    from creste_lab.sim.groundtruth import load_ground_truth
+                 every: int = 5, name: str = "reward (retrained)", features: Callable | None = None,
+                 frame_features: Callable[[int], torch.Tensor] | None = None, init: Callable[[], torch.nn.Module] | None = None,
+                 ) -> Callable:  # fmt: skip
+    """The inspector's retrain hook: ``store → {name: BevProvider}``.
 
-    demos = sequence_demo_set(root, sequence, preset=preset, every=every)
-    gt = load_ground_truth(root, sequence)
-    traj = CodaDataset(root).poses(sequence)
+    Each call trains on the expert windows starting at every ``every``-th frame and at every frame of
+    ``sequence`` the store annotates (so a drawing on any frame is trained on), as Phase III (α) where the
+    store has bad counterfactuals and plain MaxEnt where it has none. The windows are built on the first
+    call that needs them (and kept), so making the hook is cheap.
+
+    Args:
+        root: a generated CODa-layout folder (with ``sim_gt``: the expert windows and their costs).
+        sequence: the sequence.
+        preset: reward preset.
+        epochs: training epochs (default: the preset's).
+        seed: initialisation and shuffling seed (the same for every call, so two calls differ only by the store).
+        every: a window starts at every ``every``-th frame.
+        name: the returned layer's name.
+        features: ``window → (C, H, W)`` reward input of a training window (default: the ground-truth
+            structured BEV of the world crop), e.g. the encoder's ``y_bev`` cut to the reward grid.
+        frame_features: ``frame → (C, H, W)`` the same input for any frame, for the returned layer; needed with ``features``.
+        init: ``() → reward network`` to continue training (e.g. the shipped reward); default: a fresh MS-FCN.
+
+    Returns:
+        ``retrain(store) -> {name: provider}``; the provider's ``model`` attribute is the trained network.
+    """
+    from creste_lab.reward.active import counterfactual_visits
+    from creste_lab.reward.config import get_reward_preset, reward_grid
+    from creste_lab.reward.train import predict_reward, train_reward_model
+
+    if (features is None) != (frame_features is None):
+        raise ValueError("make_retrain: give features and frame_features together (training and display inputs)")
     cfg = get_reward_preset(preset)
-    grid: BevGrid = demos.grid
-    fov = grid_fov(preset, grid)
+    spec = reward_grid(get_preset(preset).bev)
+    every_frames = range(0, len(CodaDataset(root).poses(sequence).T_world_body), every)
+    demo_sets: dict[tuple[int, ...], object] = {}  # the last window set built
+
+    def windows(frames: tuple[int, ...]):
+        if frames not in demo_sets:
+            demo_sets.clear()
+            demo_sets[frames] = sequence_demo_set(root, sequence, preset=preset, frames=frames, features=features)
+        return demo_sets[frames]
+
+    @functools.cache
+    def world_features() -> Callable[[int], torch.Tensor]:
+        """``frame → (C, H, W)`` ground-truth structured BEV at the frame's pose (the default display input)."""
+        from creste_lab.reward.bev_inputs import world_bev_features
+        from creste_lab.sim.groundtruth import load_ground_truth
+
+        gt, traj = load_ground_truth(root, sequence), CodaDataset(root).poses(sequence)
+        return lambda frame: torch.as_tensor(world_bev_features(gt.world, np.r_[traj.xyz_m[frame, :2], traj.yaw_rad[frame]], spec.grid))
 
     def retrain(store) -> dict:
+        annotated = {f for s, f in store.keys() if s == sequence}
+        demos = windows(tuple(sorted(set(every_frames) | annotated)))
         cf, has = counterfactual_visits(demos, store)
         alpha = cfg.active.phase3_alpha if bool(has.any()) else 0.0
         irl = dataclasses.replace(cfg.irl, alpha=alpha, epochs=cfg.irl.epochs if epochs is None else epochs)
         log.info("retrain: %d windows, %d with counterfactuals, alpha %.2f", len(demos), int(has.sum()), alpha)
-        model = train_reward_model(demos, irl, cfg.msfcn, generator=torch.Generator().manual_seed(seed), cf_visits=cf).model
+        model = train_reward_model(demos, irl, cfg.msfcn, generator=torch.Generator().manual_seed(seed), cf_visits=cf,
+                                   model=None if init is None else init()).model  # fmt: skip
+        grid: BevGrid = demos.grid
+        fov = grid_fov(preset, grid)
+        show = frame_features if frame_features is not None else world_features()
 
         def provider(frame: int) -> tuple[np.ndarray, BevGrid]:
-            pose = np.r_[traj.xyz_m[frame, :2], traj.yaw_rad[frame]]
-            r = predict_reward(model, world_bev_features(gt.world, pose, grid)[None])[0].numpy()
+            r = predict_reward(model, torch.as_tensor(show(frame), dtype=torch.float32)[None])[0].numpy()
             return reward_rgb(r, fov), grid
 
         provider.model = model  # for notebooks and tests
