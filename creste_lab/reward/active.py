@@ -28,7 +28,7 @@ from torch import Tensor, nn
 
 from creste_lab.reward.annotations import BAD, AnnotationStore
 from creste_lab.reward.annotator import SimulatedAnnotator
-from creste_lab.reward.config import RewardConfig
+from creste_lab.reward.config import IrlConfig, RewardConfig
 from creste_lab.reward.counterfactuals import generate_counterfactuals
 from creste_lab.reward.demos import DemoSet, cached_world, rasterise_path
 from creste_lab.reward.evaluate import rollout_deviation
@@ -39,6 +39,8 @@ __all__ = [
     "ActiveResult",
     "select_for_annotation",
     "annotate_windows",
+    "CounterfactualInputs",
+    "counterfactual_inputs",
     "counterfactual_paths",
     "counterfactual_visits",
     "run_active_learning",
@@ -218,6 +220,52 @@ def counterfactual_paths(
     return paths, weights, levels
 
 
+@dataclass(frozen=True)
+class CounterfactualInputs:
+    """What Phase III trains on from an annotation store (:func:`counterfactual_inputs`)."""
+
+    visits: Tensor
+    """(N, H, W) ρ_S, the weighted sum of each window's rejected rasters (:func:`counterfactual_visits`)."""
+    has_cf: Tensor
+    """(N,) bool, windows with at least one rejected candidate."""
+    paths: Tensor | None = None
+    """(N, K, H, W) each rejected raster for the ranking term (:func:`counterfactual_paths`), or None when off."""
+    weights: Tensor | None = None
+    """(N, K) their weights, or None."""
+    levels: Tensor | None = None
+    """(N, K) their severities, or None."""
+
+    def train_kwargs(self) -> dict[str, Tensor | None]:
+        """Keyword arguments of :func:`~creste_lab.reward.train.train_reward_model`."""
+        return {"cf_visits": self.visits, "cf_paths": self.paths, "cf_weights": self.weights, "cf_levels": self.levels}
+
+
+def counterfactual_inputs(demos: DemoSet, store: AnnotationStore, cfg: RewardConfig, *,
+                          irl: IrlConfig | None = None) -> CounterfactualInputs:  # fmt: skip
+    """ρ_S and (when ``irl.cf_rank_weight > 0``) the per-candidate rasters of every window, with the preset's
+    reason weights, severities and expert margin: the one place Phase III, ``train-reward`` and the viewer's
+    retrain read an annotation store.
+
+    Args:
+        demos: the windows.
+        store: their annotations.
+        cfg: reward settings (``active`` for reasons and margin).
+        irl: the IRL settings Phase III trains with (default ``cfg.irl``): the ranking term is built only
+            when its weight is positive.
+
+    Returns:
+        A :class:`CounterfactualInputs`.
+    """
+    a = cfg.active
+    irl = cfg.irl if irl is None else irl
+    weights = dict(a.reason_weights) or None
+    visits, has = counterfactual_visits(demos, store, reason_weights=weights, expert_margin_cells=a.cf_expert_margin_cells)
+    if irl.cf_rank_weight <= 0:
+        return CounterfactualInputs(visits, has)
+    paths, w, levels = counterfactual_paths(demos, store, reason_weights=weights, reason_levels=dict(a.reason_levels))
+    return CounterfactualInputs(visits, has, paths, w, levels)
+
+
 def run_active_learning(
     demos: DemoSet,
     cfg: RewardConfig,
@@ -258,18 +306,13 @@ def run_active_learning(
         dev = rollout_deviation(reward, demos, cfg.irl)
         idx = select_for_annotation(dev, a.select_hausdorff_m, a.max_selected)
         n_new = annotate_windows(demos, idx, cfg, store, rng, world_of=world_of)
-        visits, has = counterfactual_visits(demos, store, reason_weights=dict(a.reason_weights) or None,
-                                            expert_margin_cells=a.cf_expert_margin_cells)  # fmt: skip
-        logger.info("round %d: %d selected (%d new), %d windows with bad counterfactuals", i, len(idx), n_new, int(has.sum()))
         irl3 = dataclasses.replace(cfg.irl, alpha=a.phase3_alpha, epochs=a.phase3_epochs)
+        cf = counterfactual_inputs(demos, store, cfg, irl=irl3)
+        logger.info("round %d: %d selected (%d new), %d windows with bad counterfactuals", i, len(idx), n_new,
+                    int(cf.has_cf.sum()))  # fmt: skip
         init = copy.deepcopy(current).train() if a.phase3_init == "warm" else None
-        paths = weights = levels = None
-        if irl3.cf_rank_weight > 0:
-            paths, weights, levels = counterfactual_paths(demos, store, reason_weights=dict(a.reason_weights) or None,
-                                                          reason_levels=dict(a.reason_levels))  # fmt: skip
-        train = train_reward_model(demos, irl3, cfg.msfcn, generator=generator, cf_visits=visits, cf_paths=paths,
-                                   cf_weights=weights, cf_levels=levels, encoder=encoder, model=init,
-                                   out_dir=sub(f"round{i}"), progress=progress)  # fmt: skip
+        train = train_reward_model(demos, irl3, cfg.msfcn, generator=generator, **cf.train_kwargs(), encoder=encoder,
+                                   model=init, out_dir=sub(f"round{i}"), progress=progress)  # fmt: skip
         num_bad = sum(len(ann.bad) for ann in store.load_many([demos.key(k) for k in range(len(demos))]).values())
         result.rounds.append(RoundResult(tuple(demos.key(k) for k in idx.tolist()), dev, num_bad, train))
         current = train.model

@@ -18,7 +18,7 @@ import torch
 
 from creste_lab.config import get_preset
 from creste_lab.data.atomic import atomic_save_json
-from creste_lab.reward.active import annotate_windows, counterfactual_visits, run_active_learning, select_for_annotation
+from creste_lab.reward.active import annotate_windows, counterfactual_inputs, run_active_learning, select_for_annotation
 from creste_lab.reward.annotations import AnnotationStore
 from creste_lab.reward.annotator import SimulatedAnnotator
 from creste_lab.reward.config import RewardConfig, get_reward_preset, reward_grid
@@ -57,8 +57,9 @@ def train_reward(
 ) -> Path:
     """Train the MS-FCN reward by (counterfactual) MaxEnt IRL on expert windows of the embedded world.
 
-    Without ``annotations`` (or with α = 0) this is Phase I; with an annotation store and α > 0 it
-    is Phase III (fresh weights, counterfactuals mixed into the negative term).
+    Without ``annotations`` this is Phase I; with an annotation store it is Phase III (fresh weights; the
+    rejected candidates enter through α·ρ_S and, where the preset's ``irl.cf_rank_weight`` is positive, the
+    per-trajectory ranking term).
 
     Args:
         out: Folder for ``reward.safetensors``, ``reward.json``, ``metrics.csv`` and ``config.json``.
@@ -80,15 +81,16 @@ def train_reward(
         alpha = cfg.active.phase3_alpha if annotations is not None else 0.0
     irl = dataclasses.replace(cfg.irl, alpha=alpha, epochs=cfg.irl.epochs if epochs is None else epochs)
     demos = load_demos(preset, tuple(areas) or tuple(area_names("train")), cfg, seed=seed, max_windows=max_windows)
-    cf = None
+    cf_kwargs: dict = {}
     if annotations is not None:
-        cf, has = counterfactual_visits(demos, AnnotationStore(annotations))
-        logger.info("train_reward: %d of %d windows have bad counterfactuals", int(has.sum()), len(demos))
+        cf = counterfactual_inputs(demos, AnnotationStore(annotations), cfg, irl=irl)
+        cf_kwargs = cf.train_kwargs()
+        logger.info("train_reward: %d of %d windows have bad counterfactuals", int(cf.has_cf.sum()), len(demos))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_save_json(out / "config.json", {"reward": dataclasses.replace(cfg, irl=irl).to_dict(), "preset": preset,
                                            "areas": list(areas), "seed": seed, "windows": len(demos)})  # fmt: skip
-    train_reward_model(demos, irl, cfg.msfcn, generator=torch.Generator().manual_seed(seed), cf_visits=cf,
+    train_reward_model(demos, irl, cfg.msfcn, generator=torch.Generator().manual_seed(seed), **cf_kwargs,
                        out_dir=out, progress=progress)  # fmt: skip
     return out
 

@@ -70,7 +70,7 @@ def make_retrain(root: str | Path, sequence: str, *, preset: str = "lab", epochs
     Returns:
         ``retrain(store) -> {name: provider}``; the provider's ``model`` attribute is the trained network.
     """
-    from creste_lab.reward.active import counterfactual_visits
+    from creste_lab.reward.active import counterfactual_inputs
     from creste_lab.reward.config import get_reward_preset, reward_grid
     from creste_lab.reward.train import predict_reward, train_reward_model
 
@@ -99,11 +99,13 @@ def make_retrain(root: str | Path, sequence: str, *, preset: str = "lab", epochs
     def retrain(store) -> dict:
         annotated = {f for s, f in store.keys() if s == sequence}
         demos = windows(tuple(sorted(set(every_frames) | annotated)))
-        cf, has = counterfactual_visits(demos, store)
-        alpha = cfg.active.phase3_alpha if bool(has.any()) else 0.0
-        irl = dataclasses.replace(cfg.irl, alpha=alpha, epochs=cfg.irl.epochs if epochs is None else epochs)
-        log.info("retrain: %d windows, %d with counterfactuals, alpha %.2f", len(demos), int(has.sum()), alpha)
-        model = train_reward_model(demos, irl, cfg.msfcn, generator=torch.Generator().manual_seed(seed), cf_visits=cf,
+        irl = dataclasses.replace(cfg.irl, alpha=cfg.active.phase3_alpha, epochs=cfg.irl.epochs if epochs is None else epochs)
+        cf = counterfactual_inputs(demos, store, cfg, irl=irl)
+        if not bool(cf.has_cf.any()):
+            irl = dataclasses.replace(irl, alpha=0.0)
+        log.info("retrain: %d windows, %d with counterfactuals, alpha %.2f, ranking weight %.2f", len(demos),
+                 int(cf.has_cf.sum()), irl.alpha, irl.cf_rank_weight)  # fmt: skip
+        model = train_reward_model(demos, irl, cfg.msfcn, generator=torch.Generator().manual_seed(seed), **cf.train_kwargs(),
                                    model=None if init is None else init()).model  # fmt: skip
         grid: BevGrid = demos.grid
         fov = grid_fov(preset, grid)

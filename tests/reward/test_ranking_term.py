@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from creste_lab.reward.active import counterfactual_paths, run_active_learning
+from creste_lab.reward.active import counterfactual_inputs, counterfactual_paths, counterfactual_visits, run_active_learning
 from creste_lab.reward.annotations import BAD, GOOD, Annotation, AnnotationStore
 from creste_lab.reward.config import IrlConfig, MsfcnConfig, get_reward_preset
 from creste_lab.reward.irl import counterfactual_ranking_loss
@@ -122,6 +122,21 @@ class TestRankingData:
         assert not bool(paths[[0, 1, 3, 4, 5]].any())
         dropped, wd, _ = counterfactual_paths(street_demos, store, reason_weights={"costly": 0.0})
         assert dropped.shape[1] == 1 and wd[2].tolist() == [1.0]  # a zero-weight rejection is left out
+
+    def test_inputs_follow_the_config(self, street_demos, tmp_path) -> None:
+        store = AnnotationStore(tmp_path)
+        w = street_demos.windows[2]
+        store.save(Annotation(w.sequence, w.frame, (w.path_ego, w.path_ego + [0.0, 1.0], w.path_ego + [0.0, -1.0]),
+                              np.array([GOOD, BAD, BAD]), reasons=((), ("costly",), ("road", "lethal"))))  # fmt: skip
+        base = get_reward_preset("lab", quick=True)
+        cfg = dataclasses.replace(base, irl=dataclasses.replace(base.irl, cf_rank_weight=0.0),
+                                  active=dataclasses.replace(base.active, reason_weights=(("costly", 0.25),)))  # fmt: skip
+        off = counterfactual_inputs(street_demos, store, cfg)
+        want, _ = counterfactual_visits(street_demos, store, reason_weights={"costly": 0.25})
+        assert torch.equal(off.visits, want) and off.paths is None and off.has_cf.tolist()[2]
+        on = counterfactual_inputs(street_demos, store, cfg, irl=dataclasses.replace(cfg.irl, cf_rank_weight=1.0))
+        assert on.paths.shape[1] == 2 and on.weights[2].tolist() == [0.25, 1.0] and on.levels[2].tolist() == [1.0, 2.0]
+        assert set(on.train_kwargs()) == {"cf_visits", "cf_paths", "cf_weights", "cf_levels"}
 
     def test_ranking_term_trains_the_candidate_down(self, street_demos, tmp_path) -> None:
         """The same data, the same seed: with the ranking term the rejected candidate ends cheaper relative to
