@@ -363,11 +363,11 @@ REWARD_PRESETS: dict[str, RewardConfig] = {
     "lab": RewardConfig(
         preset="lab",
         msfcn=MsfcnConfig(prepool=(32, 16), skip=(16, 8), trunk=(16, 16)),
-        irl=IrlConfig(epochs=4, lr=2e-3),
+        irl=IrlConfig(epochs=4, lr=2e-3, cf_rank_weight=1.0, cf_rank_between_weight=1.0),
         demos=DemoConfig(routes_per_area=25),
         counterfactuals=CounterfactualConfig(offset_mean_m=2.0, offset_std_m=1.0),
         active=ActiveConfig(phase1_epochs=4, phase3_epochs=4, select_hausdorff_m=0.0, max_selected=400,
-                            reason_weights=(("costly", 0.25),)),
+                            reason_weights=(("costly", 0.25),), phase3_alpha=0.0),
     ),
 }
 """Reward settings per pipeline preset: ``paper`` = the paper's table, ``lab`` = narrower, 25 expert routes per
@@ -375,8 +375,11 @@ training area (about 5,000 windows over the four training areas) for 4 epochs pe
 counterfactuals (control points pushed by N(±2 m, 1 m), so they cross the curb into the road; the paper's
 N(±1 m, 0.5 m) mostly stays on the sidewalk and its grass verge), costly detours weighted 0.25 against road and
 lethal mistakes, and the 400 windows whose plan strays farthest annotated per round (not only those straying
-more than 1 m, which were 38–54 of ~820 and too few for Phase III to see the road in every run; measured in
-``docs/reward.md`` §3)."""
+more than 1 m, which were 38–54 of ~820 and too few for Phase III to see the road in every run). Phase III
+learns from the labels through the per-trajectory ranking term (the expert above each rejected candidate, and
+a grass cut above a road crossing; ``cf_rank_weight = cf_rank_between_weight = 1``) instead of the paper's
+α·ρ_S (α = 0): on 3 seeds, held-out within-frame ranking 0.933 against 0.843 with α = 0.5 (measured in
+``docs/reward.md`` §3). The ``paper`` preset keeps α = 0.5 and no ranking term."""
 
 
 def get_reward_preset(name: str, *, quick: bool | None = None) -> RewardConfig:

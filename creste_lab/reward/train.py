@@ -270,10 +270,12 @@ def _resume(path: Path, model: nn.Module, opt, sched, generator: torch.Generator
 def _write_metrics(path: Path, history: list[dict[str, float]]) -> None:
     buf = io.StringIO()
     keys = ["epoch", "loss", "vis_loss", "grad_penalty", "smooth_penalty", "lr", "seconds"]
+    if any("rank_loss" in row for row in history):
+        keys.insert(5, "rank_loss")  # the counterfactual ranking term, when Phase III trains with it
     w = csv.DictWriter(buf, fieldnames=keys)
     w.writeheader()
     for row in history:
-        w.writerow({k: row[k] for k in keys})
+        w.writerow({k: row.get(k, "") for k in keys})
     atomic_write_text(path, buf.getvalue())
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 
@@ -22,7 +23,10 @@ def test_train_counterfactuals_retrain_evaluate(tmp_path) -> None:
     assert len(anns) == 2 and all(a.annotator == "simulated" and len(a.trajectories) == 11 for a in anns)
 
     p3 = train_reward(tmp_path / "phase3", epochs=1, annotations=store, progress=False, **common)
-    assert json.loads((p3 / "config.json").read_text())["reward"]["irl"]["alpha"] == 0.5
+    irl3 = json.loads((p3 / "config.json").read_text())["reward"]["irl"]
+    assert irl3["alpha"] == 0.0 and irl3["cf_rank_weight"] == 1.0  # the lab preset's Phase III: the ranking term
+    rank = [float(row["rank_loss"]) for row in csv.DictReader((p3 / "metrics.csv").read_text().splitlines())]
+    assert rank and all(math.isfinite(v) and v > 0 for v in rank)  # the ranking term was trained on
 
     rep = eval_reward(p3, preset="lab", areas=("kaisaniemi",), max_windows=4, quick=True, out=tmp_path / "eval.json")
     assert rep["n_samples"] == 4 and 0.0 <= rep["expert_match_rate"] <= 1.0
