@@ -72,6 +72,8 @@ def main() -> None:
     ap.add_argument("--rank-temperature", type=float, default=None, help="IrlConfig.cf_rank_temperature (default: the preset's)")
     ap.add_argument("--rank-between", type=float, default=None,
                     help="IrlConfig.cf_rank_between_weight: pairs of rejected candidates ordered by severity (default: the preset's)")
+    ap.add_argument("--rank-push", choices=("both", "worse"), default=None,
+                    help="IrlConfig.cf_rank_between_push (default: the preset's)")
     ap.add_argument("--epochs", type=int, default=4, help="Phase III epochs")
     ap.add_argument("--save", type=Path, default=None, help="write the Phase III checkpoint here")
     ap.add_argument("--out", type=Path, required=True)
@@ -116,6 +118,8 @@ def main() -> None:
         irl3 = dataclasses.replace(irl3, cf_rank_weight=args.rank_weight)
     if args.rank_temperature is not None:
         irl3 = dataclasses.replace(irl3, cf_rank_temperature=args.rank_temperature)
+    if args.rank_push is not None:
+        irl3 = dataclasses.replace(irl3, cf_rank_between_push=args.rank_push)
     if args.rank_between is not None:
         irl3 = dataclasses.replace(irl3, cf_rank_between_weight=args.rank_between)
     paths = weights_k = levels = None

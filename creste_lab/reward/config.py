@@ -173,6 +173,9 @@ class IrlConfig:
     cf_rank_between_weight: float = 0.0
     """Weight of the ranking term's pairs of rejected candidates of different severity
     (:attr:`ActiveConfig.reason_levels`); 0 = off."""
+    cf_rank_between_push: str = "both"
+    """``"both"``: a between pair raises the better candidate as it lowers the worse; ``"worse"``: it only lowers
+    the worse (see :func:`~creste_lab.reward.irl.counterfactual_ranking_loss`)."""
     grad_penalty_weight: float = 1.0
     """α_reg of the two-sided gradient penalty (paper 1.0; reference configs 0.01 or 1e−4)."""
     smooth_weight: float = 4.0
@@ -206,6 +209,8 @@ class IrlConfig:
             raise ValueError(f"IrlConfig.alpha must be in [0, 1], got {self.alpha}")
         if self.vi_iters < 1 or self.horizon < 1 or self.epochs < 0 or self.batch_size < 1:
             raise ValueError("IrlConfig: vi_iters, horizon and batch_size must be >= 1 and epochs >= 0")
+        if self.cf_rank_between_push not in ("both", "worse"):
+            raise ValueError(f"IrlConfig.cf_rank_between_push must be 'both' or 'worse', got {self.cf_rank_between_push!r}")
         if not self.cf_rank_temperature > 0:
             raise ValueError(f"IrlConfig.cf_rank_temperature must be > 0, got {self.cf_rank_temperature}")
         for name in ("maxent_weight", "cf_rank_weight", "cf_rank_between_weight", "grad_penalty_weight", "smooth_weight", "lr", "weight_decay"):

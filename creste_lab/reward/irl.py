@@ -172,6 +172,7 @@ def counterfactual_ranking_loss(
     temperature: float = 0.1,
     cf_levels: Tensor | None = None,
     between_weight: float = 0.0,
+    between_push: str = "both",
 ) -> Tensor:
     """Per-trajectory ranking of the expert over its rejected counterfactuals (Bradley–Terry).
 
@@ -198,6 +199,9 @@ def counterfactual_ranking_loss(
         temperature: τ, reward per expert cell.
         cf_levels: (B, K) severity of each rejected candidate (higher is worse), or None.
         between_weight: weight of the between-candidate pairs (0: expert pairs only).
+        between_push: ``"both"`` (Bradley–Terry: the better candidate is raised as the worse is lowered) or
+            ``"worse"`` (the better candidate's return is held constant: a road crossing is pushed below a grass
+            cut without the grass cut being raised).
 
     Returns:
         Scalar loss.
@@ -241,7 +245,10 @@ def counterfactual_ranking_loss(
         real = w > 0
         # pair (i, j): i better (lower severity) than j, both real candidates of the window
         ordered = (lv[:, :, None] < lv[:, None, :]) & real[:, :, None] & real[:, None, :]
-        diff = (r_k[:, None, :] - r_k[:, :, None]) / temperature  # R_j − R_i
+        if between_push not in ("both", "worse"):
+            raise ValueError(f"counterfactual_ranking_loss: between_push must be 'both' or 'worse', got {between_push!r}")
+        better = r_k.detach() if between_push == "worse" else r_k
+        diff = (r_k[:, None, :] - better[:, :, None]) / temperature  # R_j − R_i
         pairs = ordered.to(reward.dtype)
         between = (pairs * torch.nn.functional.softplus(diff)).sum(dim=(1, 2)) / pairs.sum(dim=(1, 2)).clamp(min=1.0)
         loss = loss + between_weight * between
@@ -426,7 +433,8 @@ def irl_step(
             raise ValueError("irl_step: cf_paths needs cf_weights")
         rank = counterfactual_ranking_loss(reward, expert_visits, cf_paths, cf_weights, mask=mask,
                                            temperature=cfg.cf_rank_temperature, cf_levels=cf_levels,
-                                           between_weight=cfg.cf_rank_between_weight)  # fmt: skip
+                                           between_weight=cfg.cf_rank_between_weight,
+                                           between_push=cfg.cf_rank_between_push)  # fmt: skip
         loss = loss + cfg.cf_rank_weight * rank
         rank = rank.detach()
     return IrlStep(loss, vis.detach(), gp.detach(), sm.detach(), reward.detach(), policy, visits, expert_visits, cf_visits,

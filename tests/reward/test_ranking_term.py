@@ -90,6 +90,27 @@ class TestRankingLoss:
         with pytest.raises(ValueError, match="cf_levels"):
             counterfactual_ranking_loss(r, e, s, w, cf_levels=torch.ones(1, 3), between_weight=1.0)
 
+    def test_between_pairs_can_push_only_the_worse(self) -> None:
+        e = torch.tensor([[[1.0, 0.0, 0.0, 0.0]]])
+        s = torch.tensor([[[[0.0, 1.0, 0.0, 0.0]], [[0.0, 0.0, 1.0, 0.0]]]])
+        w, lv = torch.ones(1, 2), torch.tensor([[1.0, 2.0]])
+        grads = {}
+        for push in ("both", "worse"):
+            r = torch.tensor([[[0.0, -1.0, -1.0, 0.0]]], requires_grad=True)
+            loss = counterfactual_ranking_loss(r, e, s, w, temperature=1.0, cf_levels=lv, between_weight=0.5, between_push=push)
+            loss.backward()
+            grads[push] = r.grad[0, 0].clone()
+            value = float(loss.detach())
+        assert value == pytest.approx(math.log1p(math.exp(-1.0)) + 0.5 * math.log(2.0))  # same value, other gradient
+        expert_only = 0.5 * (1.0 / (1.0 + math.exp(1.0)))  # ∂/∂r of the mean expert pair on a candidate's own cell
+        assert float(grads["worse"][1]) == pytest.approx(expert_only)  # the grass cut is not raised by its pair
+        assert float(grads["both"][1]) < float(grads["worse"][1])
+        assert float(grads["worse"][2]) == pytest.approx(float(grads["both"][2]))  # the road crossing is lowered alike
+        with pytest.raises(ValueError, match="between_push"):
+            counterfactual_ranking_loss(r, e, s, w, cf_levels=lv, between_weight=1.0, between_push="better")
+        with pytest.raises(ValueError, match="cf_rank_between_push"):
+            IrlConfig(cf_rank_between_push="x")
+
     def test_exceptions(self) -> None:
         e, s, w = _line()
         r = torch.zeros(1, 1, 4)
