@@ -175,7 +175,9 @@ class IrlConfig:
     (:attr:`ActiveConfig.reason_levels`); 0 = off."""
     cf_rank_between_push: str = "both"
     """``"both"``: a between pair raises the better candidate as it lowers the worse; ``"worse"``: it only lowers
-    the worse (see :func:`~creste_lab.reward.irl.counterfactual_ranking_loss`)."""
+    the worse (see :func:`~creste_lab.reward.irl.counterfactual_ranking_loss`). Measured on held-out windows
+    (seed 1, ``docs/experiments/2026-12-17-ranking-term.md``): "worse" lets the whole reward drift down and ranks
+    cells 0.438 against 0.933 for "both"; kept for the comparison."""
     grad_penalty_weight: float = 1.0
     """α_reg of the two-sided gradient penalty (paper 1.0; reference configs 0.01 or 1e−4)."""
     smooth_weight: float = 4.0
