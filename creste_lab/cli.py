@@ -14,6 +14,7 @@
     creste-lab eval-reward --checkpoint DIR     expert match, ranking accuracy, regret on held-out areas
     creste-lab run [--source coda|bag|live]     the deployed chain per frame: cost maps, arcs, commands, latency
     creste-lab train-runtime-weights            the runtime reward on the encoder's output (the shipped lab weights)
+    creste-lab animate vi | irl | replay PATH   GIFs: value iteration converging, the reward over IRL epochs, a mission replay
 
 A command that fails prints one line, ``creste-lab COMMAND: error: MESSAGE``, to stderr and exits with
 status 1 (Ctrl-C: status 130); the output folder it created is removed again (resumable commands keep
@@ -223,7 +224,12 @@ COMMANDS: dict[str, Command] = {
     "sim generate": Command("creste_lab.cli", "sim_generate", "out"),
     "sim verify": Command("creste_lab.cli", "sim_verify"),
     "sim areas": Command("creste_lab.cli", "sim_areas"),
+    "animate vi": Command("creste_lab.viz.commands", "animate_vi", "out"),
+    "animate irl": Command("creste_lab.viz.commands", "animate_irl", "out"),
+    "animate replay": Command("creste_lab.viz.commands", "animate_replay_command", "out"),
 }
+_GROUPS = ("sim", "animate")
+"""Commands with a second word (``sim generate``, ``animate vi``)."""
 
 
 def _usage() -> str:
@@ -287,11 +293,12 @@ def main(argv: list[str] | None = None) -> None:
         print(_usage())
         raise SystemExit(0 if args else 2)
     name, rest = args[0], args[1:]
-    if name == "sim" and rest and not rest[0].startswith("-"):
-        name, rest = f"sim {rest[0]}", rest[1:]
+    if name in _GROUPS and rest and not rest[0].startswith("-"):
+        name, rest = f"{name} {rest[0]}", rest[1:]
     if name not in COMMANDS:
-        subs = [c.split()[1] for c in COMMANDS if c.startswith("sim ")]
-        what = f"sim needs one of {', '.join(subs)}" if name.split()[0] == "sim" else f"unknown command {name!r}"
+        group = name.split()[0]
+        subs = [c.split()[1] for c in COMMANDS if c.startswith(f"{group} ")]
+        what = f"{group} needs one of {', '.join(subs)}" if group in _GROUPS else f"unknown command {name!r}"
         print(f"creste-lab: {what}\n\n{_usage()}", file=sys.stderr)
         raise SystemExit(2)
     cmd = COMMANDS[name]
