@@ -82,6 +82,8 @@ def _save(fig, update, n_frames: int, out: str | Path, fps: float, dpi: int) -> 
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.stem}.tmp{os.getpid()}{out.suffix}")
     try:
+        update(0)
+        fig.tight_layout()  # laid out once, with the first frame's (two-line) title in place
         with writer.saving(fig, str(tmp), dpi):
             for i in range(n_frames):
                 update(i)
@@ -195,7 +197,6 @@ def animate_value_iteration(
     ax.plot(*_cell_display(grid, g_cell), "*", ms=15, color="gold", mec="k", label="goal")
     ax.legend(fontsize=7, loc="lower right", framealpha=0.8)
     title = ax.set_title("", fontsize=9)
-    fig.tight_layout()
 
     def update(i: int) -> None:
         im.set_data(np.ma.masked_array(values[i], ~shown))
@@ -308,7 +309,6 @@ def animate_reward_training(
         ax.plot(-p[:, 1], p[:, 0], "-", color="w", lw=1.5, label="expert path")
         ax.legend(fontsize=7, loc="lower right", framealpha=0.8)
     title = ax.set_title("", fontsize=9)
-    fig.tight_layout()
     last = frames[-1][0]
 
     def update(i: int) -> None:
@@ -375,6 +375,18 @@ def chosen_arc_xy(pose: np.ndarray, curvature_m_inv: float, length_m: float, sam
     return arc_world_xy(pose, ego)
 
 
+def _world_crop(world, xy_m: np.ndarray, margin_m: float) -> tuple[slice, slice, tuple[float, float, float, float]] | None:
+    """Rows, columns and imshow extent of the part of ``world`` within ``margin_m`` of the points (None: outside)."""
+    g = world.grid
+    lo, hi = xy_m.min(0) - margin_m, xy_m.max(0) + margin_m
+    j0, j1 = max(math.floor((lo[0] - g.x0_m) / g.resolution_m), 0), min(math.ceil((hi[0] - g.x0_m) / g.resolution_m), g.nx)
+    i0, i1 = max(math.floor((lo[1] - g.y0_m) / g.resolution_m), 0), min(math.ceil((hi[1] - g.y0_m) / g.resolution_m), g.ny)
+    if j1 <= j0 or i1 <= i0:
+        return None
+    r = g.resolution_m
+    return slice(i0, i1), slice(j0, j1), (g.x0_m + j0 * r, g.x0_m + j1 * r, g.y0_m + i0 * r, g.y0_m + i1 * r)
+
+
 def _robot_triangle(pose: np.ndarray, size_m: float) -> np.ndarray:
     tri = np.array([[size_m, 0.0], [-0.6 * size_m, 0.55 * size_m], [-0.6 * size_m, -0.55 * size_m]])
     return arc_world_xy(pose, tri)
@@ -431,13 +443,15 @@ def animate_replay(
         raise ValueError(f"animate_replay: the replay chose arc {int(used.max())} but the fan has {len(fan)} arcs; pass the fan the mission used")
     arc_len = float(np.max(fan.length_m))
 
+    half = window_m / 2.0
     fig, ax = plt.subplots(figsize=(6.0, 6.0))
-    if world is not None:
-        ext = world.grid.extent_m
+    crop = None if world is None else _world_crop(world, np.vstack([lg.mission.route_xy_m, lg.pose[:, :2]]), half)
+    if crop is not None:
+        rows, cols, ext = crop
         if background == "terrain":
-            ax.imshow(terrain_to_rgb(world.terrain), origin="lower", extent=ext, interpolation="nearest")
+            ax.imshow(terrain_to_rgb(world.terrain[rows, cols]), origin="lower", extent=ext, interpolation="nearest")
         else:
-            cost = np.asarray(world.cost, np.float64)
+            cost = np.asarray(world.cost[rows, cols], np.float64)
             finite = cost[np.isfinite(cost)]
             hi = float(finite.max()) if finite.size else 1.0
             cm = plt.get_cmap("YlGnBu").with_extremes(over=(0.85, 0.1, 0.1))
@@ -469,8 +483,6 @@ def animate_replay(
     cuts = sorted({iv.tick for iv in lg.interventions if 0 <= iv.tick < T - 1})
     path_nan = np.insert(path, [c + 1 for c in cuts], np.nan, axis=0)
     where = np.arange(T) + np.searchsorted(np.asarray(cuts), np.arange(T), side="left")  # row of tick t in path_nan
-    half = window_m / 2.0
-    fig.tight_layout()
 
     def update(i: int) -> None:
         t = int(ticks[i])

@@ -5,7 +5,7 @@
 - ``irl``: the MS-FCN reward of one sample window over MaxEnt IRL epochs, trained epoch by epoch on a
   few windows of the bundled sample (lab preset) — about ten seconds.
 - ``replay PATH``: a mission replay saved by ``creste-lab evaluate`` (``replays/…/*.npz`` + ``.json``),
-  over its area's map when the area can be rebuilt — a few seconds plus ~2 s for the map.
+  over its area's map when the area can be rebuilt (the long mission's too) — 10–20 s for 60 frames.
 
 Files go into ``--out`` (default ``creste_lab_outputs/animations/``), never into ``data_samples/``.
 """
@@ -142,7 +142,11 @@ def _area_world(name: str, seed: int, resolution_m: float):
     from creste_lab.sim.areas import AREAS
     from creste_lab.sim.world import build_world
 
-    if name not in AREAS:
+    from creste_lab.eval.commands import LONG_MISSION_AREA
+
+    # The long mission's area is 700 m (400 m in fast runs: the same place, so the bigger map covers it).
+    area = LONG_MISSION_AREA if name == LONG_MISSION_AREA.name else AREAS.get(name)
+    if area is None:
         log.warning("animate replay: %r is not an area of the embedded map; drawing without a map", name)
         return None
-    return build_world(AREAS[name], resolution_m=resolution_m, seed=seed, osm=read_osm())
+    return build_world(area, resolution_m=resolution_m, seed=seed, osm=read_osm())

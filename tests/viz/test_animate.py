@@ -186,6 +186,16 @@ class TestCli:
         assert len(err) == 1 and err[0].startswith("creste-lab animate replay: error: no replay at")
         assert not out.exists()  # the output folder it would have created is not left behind
 
+    def test_never_writes_into_the_sample(self, capsys):
+        from creste_lab.cli import main
+        from creste_lab.data.samples import sample_root
+
+        out = sample_root() / "animations"
+        with pytest.raises(SystemExit) as e:
+            main(["animate", "vi", "--out", str(out)])
+        assert e.value.code == 1 and "refusing to write animations into the bundled sample" in capsys.readouterr().err
+        assert not out.exists()
+
     def test_unknown_animation(self, capsys):
         from creste_lab.cli import main
 
