@@ -9,6 +9,7 @@ from creste_lab.cli import main
 from creste_lab.demo import run_demo
 
 
+@pytest.mark.slow
 def test_demo_runs_the_whole_chain(tmp_path):
     """Every stage runs (quick settings) and writes its figure; the numbers are sane."""
     res = run_demo(tmp_path, quick=True)

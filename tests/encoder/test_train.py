@@ -95,6 +95,7 @@ class TestTrainStage:
             train_stage(_model(), empty, tmp_path, stage=1, epochs=1)
 
 
+@pytest.mark.slow
 def test_torchrun_two_processes_hold_the_same_weights(tmp_path):
     worker = Path(__file__).with_name("ddp_worker.py")
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(Path(__file__).parents[2]))

@@ -45,6 +45,7 @@ def test_every_method_shares_the_lidar_obstacle_check(street):
         make_cost_source("creste_nocf", street, grid, agents)
 
 
+@pytest.mark.slow
 def test_table_rows_reasons_figures_and_replays(tmp_path, monkeypatch):
     monkeypatch.setenv("CRESTE_LAB_FAST", "1")
     methods = ("geometric_ideal", "oracle_ideal", "creste_nocf", "creste")
@@ -77,6 +78,7 @@ def test_table_rows_reasons_figures_and_replays(tmp_path, monkeypatch):
     assert not (tmp_path / "table3.csv").exists()
 
 
+@pytest.mark.slow
 def test_parallel_run_equals_the_serial_run(tmp_path, monkeypatch):
     monkeypatch.setenv("CRESTE_LAB_FAST", "1")
     kw = dict(areas=("kluuvi",), methods=("geometric", "geometric_ideal"), long_mission=False, figures=False,
@@ -122,6 +124,7 @@ def kamppi():
     return world, agents, missions
 
 
+@pytest.mark.slow
 def test_oracle_needs_far_fewer_interventions_than_geometry(kamppi):
     world, agents, missions = kamppi
     grid = get_preset("lab").bev.grid

@@ -88,6 +88,7 @@ def test_resume_after_kill_is_identical(small, cfg, full_run, tmp_path):
     assert not [p for p in out.rglob("*.tmp")]
 
 
+@pytest.mark.slow
 def test_shards_partition_and_agree(small, cfg, full_run, tmp_path):
     out = tmp_path / "sharded"
     seen = []

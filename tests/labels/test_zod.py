@@ -38,6 +38,7 @@ def _probe_data(teacher, frames):
     return feats, targets
 
 
+@pytest.mark.slow
 def test_linear_probe_beats_random_weights_on_vehicle_iou(teacher, zod):
     from creste_lab.labels.evaluate import fit_linear_probe, probe_iou
 

@@ -6,11 +6,14 @@ import csv
 import json
 import math
 
+import pytest
+
 from creste_lab.reward.annotations import AnnotationStore
 from creste_lab.reward.commands import counterfactuals, eval_reward, train_reward
 from creste_lab.reward.train import load_checkpoint
 
 
+@pytest.mark.slow
 def test_train_counterfactuals_retrain_evaluate(tmp_path) -> None:
     common = {"preset": "lab", "areas": ("kamppi",), "max_windows": 8, "quick": True}
     p1 = train_reward(tmp_path / "phase1", epochs=1, progress=False, **common)

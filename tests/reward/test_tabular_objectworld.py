@@ -414,6 +414,7 @@ def test_msfcn_1x1_kernels_keep_the_layout_and_shrink_the_receptive_field() -> N
         assert (far.max() > 0) == reach
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [3, 5])
 def test_msfcn_recovers_reward_better_than_linear_maxent(seed: int) -> None:
     """Quick recovery (the 32×32 benchmark world, 128 demos, 150 steps instead of 200; ≈ 12 s per seed on one core).

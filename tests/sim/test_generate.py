@@ -96,6 +96,7 @@ def test_bev_ground_truth_is_walkable_under_the_robot(sample):
     assert np.isfinite(cost[r, c]) and cost[r, c] <= 3.0
 
 
+@pytest.mark.slow
 def test_seeds_differ_and_repeat(tmp_path):
     a = generate_sequence(GenerateSpec(num_frames=2, seed=3, sequence="a"), tmp_path / "a", progress=False)
     b = generate_sequence(GenerateSpec(num_frames=2, seed=3, sequence="a"), tmp_path / "b", progress=False)
@@ -106,6 +107,7 @@ def test_seeds_differ_and_repeat(tmp_path):
     assert fa[img] != fc[img]
 
 
+@pytest.mark.slow
 def test_agent_counts_override_the_preset_and_are_recorded(tmp_path):
     from creste_lab.sim.generate import plan_drive
 
@@ -157,6 +159,7 @@ def _rewrite(root, rel, data: bytes):
     (root / "manifest.json").write_text(json.dumps(manifest))
 
 
+@pytest.mark.slow
 def test_compare_regenerated_accepts_last_bit_changes_and_rejects_real_ones(tmp_path):
     from creste_lab.sim.generate import compare_regenerated
 
@@ -188,6 +191,7 @@ def test_compare_regenerated_accepts_last_bit_changes_and_rejects_real_ones(tmp_
     assert "beyond" in report.different[poses]
 
 
+@pytest.mark.slow
 def test_compare_regenerated_names_labels_images_and_tampering(tmp_path):
     from creste_lab.data.npz import npz_bytes
     from creste_lab.sim.generate import compare_regenerated
@@ -208,6 +212,7 @@ def test_compare_regenerated_names_labels_images_and_tampering(tmp_path):
     assert report.different == {"timestamps/0.txt": "changed on disk since the manifest was written"}
 
 
+@pytest.mark.slow
 def test_robot_clearance_keeps_agents_off_the_robot_and_is_recorded(tmp_path):
     from creste_lab.sim.generate import plan_drive, render_sensors
     from creste_lab.sim.scene import DYNAMIC_CLASSES

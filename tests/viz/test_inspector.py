@@ -292,6 +292,7 @@ class TestDefaultView:
         b = ins.layers["encoder features (PCA)"](f)[0]
         assert np.array_equal(a, b) and time.perf_counter() - t0 < 0.5
 
+    @pytest.mark.slow
     def test_default_retrain_fine_tunes_the_shipped_reward(self, default_view):
         ins = default_view
         import torch
@@ -365,6 +366,7 @@ def _png(path: Path) -> np.ndarray:
     return (matplotlib.image.imread(str(path))[..., :3] * 255).astype(np.int16)
 
 
+@pytest.mark.slow
 @pytest.mark.browser
 def test_real_browser_default_view(tmp_path):
     """Headless Chromium opens the inspector exactly as ``creste-lab view`` does (nothing set by hand): the first
