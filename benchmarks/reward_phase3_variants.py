@@ -114,14 +114,9 @@ def main() -> None:
           f"{shares['by_class']}", flush=True)  # fmt: skip
     irl3 = dataclasses.replace(cfg.irl, alpha=cfg.active.phase3_alpha if args.alpha is None else args.alpha,
                                epochs=args.epochs)  # fmt: skip
-    if args.rank_weight is not None:
-        irl3 = dataclasses.replace(irl3, cf_rank_weight=args.rank_weight)
-    if args.rank_temperature is not None:
-        irl3 = dataclasses.replace(irl3, cf_rank_temperature=args.rank_temperature)
-    if args.rank_push is not None:
-        irl3 = dataclasses.replace(irl3, cf_rank_between_push=args.rank_push)
-    if args.rank_between is not None:
-        irl3 = dataclasses.replace(irl3, cf_rank_between_weight=args.rank_between)
+    ranking = {"cf_rank_weight": args.rank_weight, "cf_rank_temperature": args.rank_temperature,
+               "cf_rank_between_push": args.rank_push, "cf_rank_between_weight": args.rank_between}  # fmt: skip
+    irl3 = dataclasses.replace(irl3, **{k: v for k, v in ranking.items() if v is not None})
     paths = weights_k = levels = None
     if irl3.cf_rank_weight > 0:
         paths, weights_k, levels = counterfactual_paths(train, store, reason_weights=weights,
