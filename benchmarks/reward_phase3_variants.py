@@ -8,14 +8,16 @@ Run ``python benchmarks/reward_heldout.py --epochs 4 --routes-per-area 4 --selec
     python benchmarks/reward_phase3_variants.py --seed 1 --costly 0 --out s1_c0.json         # costly detours weigh 0
     python benchmarks/reward_phase3_variants.py --seed 1 --offset-per-m 0.4 --store S1_CONE --out s1_cone.json
     python benchmarks/reward_phase3_variants.py --seed 1 --select 400 --store S1_400 --out s1_400.json
-    python benchmarks/reward_phase3_variants.py --seed 1 --select 400 --store S1_400 --rank-weight 1 --out s1_rank.json
+    python benchmarks/reward_phase3_variants.py --seed 1 --select 400 --store S1_400 --rank-between 0 --out s1_B.json
 
 Each run rebuilds the seed's training windows and the 300 held-out windows exactly as ``reward_heldout.py`` does,
-trains Phase III from scratch (α of the lab preset, 4 epochs, initialisation ``torch.Generator().manual_seed(init)``,
-``init`` = seed by default) and writes the held-out scores of ``reward_heldout.py`` to ``--out``. It also prints
+trains Phase III from scratch (the lab preset's Phase III settings, 4 epochs, initialisation
+``torch.Generator().manual_seed(init)``, ``init`` = seed by default) and writes the held-out scores of
+``reward_heldout.py`` to ``--out``. The lab preset's Phase III is now the ranking term with severity pairs (α = 0);
+the α-mix runs of the diagnosis log are ``--alpha 0.5 --rank-weight 0``. It also prints
 where the rejected candidates put their weight: the share of ρ_S inside the field of view and, by the first static
 class present in a cell, its share per class. The log of the study is in
-``docs/experiments/2026-12-17-phase3-diagnosis.md``.
+``docs/experiments/2026-12-17-phase3-diagnosis.md`` and ``docs/experiments/2026-12-17-ranking-term.md``.
 """
 
 from __future__ import annotations
