@@ -3,7 +3,8 @@
 Run ``python benchmarks/reward_heldout.py`` (defaults: the ``lab`` preset, its demonstration settings,
 3 seeds). For every seed it runs CREStE's active loop on ground-truth BEV inputs of the training areas —
 Phase I (MaxEnt IRL, α = 0), Phase II (the simulated operator labels counterfactuals around the
-windows whose plan strays from the expert) and Phase III (retrain from scratch, α = 0.5) — and scores
+windows whose plan strays from the expert) and Phase III (retrain from scratch with the preset's counterfactual
+term: for ``lab`` the ranking term with α = 0, for ``paper`` α = 0.5) — and scores
 both rewards on the held-out areas, beside the untrained network, the zero reward and the oracle
 (−hidden cost) on the same windows:
 
