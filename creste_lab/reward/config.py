@@ -385,8 +385,9 @@ lethal mistakes, and the 400 windows whose plan strays farthest annotated per ro
 more than 1 m, which were 38–54 of ~820 and too few for Phase III to see the road in every run). Phase III
 learns from the labels through the per-trajectory ranking term (the expert above each rejected candidate, and
 a grass cut above a road crossing; ``cf_rank_weight = cf_rank_between_weight = 1``) instead of the paper's
-α·ρ_S (α = 0): on 3 seeds, held-out within-frame ranking 0.933 against 0.843 with α = 0.5 (measured in
-``docs/reward.md`` §3). The ``paper`` preset keeps α = 0.5 and no ranking term."""
+α·ρ_S (α = 0): on 3 seeds, held-out within-frame ranking 0.933 against 0.843 with α = 0.5, though in closed loop
+not yet better than Phase I (measured in ``docs/reward.md`` §3.1 and §5). The ``paper`` preset keeps α = 0.5 and
+no ranking term."""
 
 
 def get_reward_preset(name: str, *, quick: bool | None = None) -> RewardConfig:
