@@ -119,6 +119,19 @@ def annotate_windows(
     return written
 
 
+def _rejected(ann, reason_weights: Mapping[str, float] | None, reason_levels: Mapping[str, int] | None):
+    """``(trajectory, weight, level)`` of each rejected trajectory of an annotation: the weight is the largest
+    reason weight among its reasons (1 for an unlisted reason, none, or ``reason_weights=None``), the level the
+    largest severity (at least 1)."""
+    reasons = ann.reasons if len(ann.reasons) == len(ann.labels) else ((),) * len(ann.labels)
+    for t, lab, why in zip(ann.trajectories, ann.labels, reasons):
+        if lab != BAD:
+            continue
+        w = 1.0 if reason_weights is None or not why else max(float(reason_weights.get(r, 1.0)) for r in why)
+        level = max([float((reason_levels or {}).get(r, 1)) for r in why] + [1.0])
+        yield t, w, level
+
+
 def counterfactual_visits(
     demos: DemoSet,
     store: AnnotationStore,
@@ -157,11 +170,7 @@ def counterfactual_visits(
             on = (demos.expert_visits[k] > 0).float()[None, None]
             m = int(expert_margin_cells)
             keep = 1.0 - (torch.nn.functional.max_pool2d(on, 2 * m + 1, stride=1, padding=m)[0, 0] if m else on[0, 0])
-        reasons = ann.reasons if len(ann.reasons) == len(ann.labels) else ((),) * len(ann.labels)
-        for t, lab, why in zip(ann.trajectories, ann.labels, reasons):
-            if lab != BAD:
-                continue
-            w = 1.0 if reason_weights is None or not why else max(float(reason_weights.get(r, 1.0)) for r in why)
+        for t, w, _ in _rejected(ann, reason_weights, None):
             raster = rasterise_path(t, demos.grid, weighting="binary")
             visits[k] += w * (raster if keep is None else raster * keep)
         has[k] = bool(visits[k].sum() > 0)
@@ -197,16 +206,7 @@ def counterfactual_paths(
     per: list[list[tuple[np.ndarray, float, float]]] = []
     for k in range(N):
         ann = anns.get(demos.key(k))
-        rows: list[tuple[np.ndarray, float, float]] = []
-        if ann is not None:
-            reasons = ann.reasons if len(ann.reasons) == len(ann.labels) else ((),) * len(ann.labels)
-            for t, lab, why in zip(ann.trajectories, ann.labels, reasons):
-                if lab != BAD:
-                    continue
-                w = 1.0 if reason_weights is None or not why else max(float(reason_weights.get(r, 1.0)) for r in why)
-                level = max([float((reason_levels or {}).get(r, 1)) for r in why] + [1.0])
-                if w > 0:
-                    rows.append((t, w, level))
+        rows = [] if ann is None else [row for row in _rejected(ann, reason_weights, reason_levels) if row[1] > 0]
         per.append(rows if max_paths is None else rows[:max_paths])
     K = max([len(r) for r in per] + [1])
     paths = torch.zeros(N, K, H, W, dtype=torch.bool)

@@ -146,20 +146,16 @@ def train_reward_model(
         t0 = time.perf_counter()
         perm = torch.randperm(N, generator=generator)
         sums = {"loss": 0.0, "vis_loss": 0.0, "grad_penalty": 0.0, "smooth_penalty": 0.0}
-        if cf_paths is not None and irl.cf_rank_weight > 0:
-            sums["rank_loss"] = 0.0
         steps = 0
         for b in range(0, N, irl.batch_size):
             idx = perm[b : b + irl.batch_size]
             if len(idx) < 2:  # BatchNorm needs two samples
                 continue
             x = _encode(encoder, demos.features[idx])
-            cf = None if cf_visits is None else cf_visits[idx]
-            paths = None if cf_paths is None else (cf_paths[idx], cf_weights[idx])
+            cf = {name: None if t is None else t[idx] for name, t in
+                  (("cf_visits", cf_visits), ("cf_paths", cf_paths), ("cf_weights", cf_weights), ("cf_levels", cf_levels))}
             step = irl_step(model, x, demos.expert_visits[idx], demos.start_cells[idx], demos.goal_cells[idx], irl,
-                            cf_visits=cf, cf_paths=None if paths is None else paths[0],
-                            cf_weights=None if paths is None else paths[1],
-                            cf_levels=None if paths is None or cf_levels is None else cf_levels[idx], mask=mask)  # fmt: skip
+                            **cf, mask=mask)  # fmt: skip
             opt.zero_grad(set_to_none=True)
             step.loss.backward()
             opt.step()
@@ -167,8 +163,8 @@ def train_reward_model(
             sums["vis_loss"] += float(step.vis_loss)
             sums["grad_penalty"] += float(step.grad_penalty)
             sums["smooth_penalty"] += float(step.smooth_penalty)
-            if step.rank_loss is not None:
-                sums["rank_loss"] += float(step.rank_loss)
+            if step.rank_loss is not None:  # the ranking term, when Phase III trains with it
+                sums["rank_loss"] = sums.get("rank_loss", 0.0) + float(step.rank_loss)
             steps += 1
             bar.update(1)
         row = {k: v / max(steps, 1) for k, v in sums.items()}
