@@ -29,7 +29,8 @@ It writes into ``out_dir``: ``table1.{csv,md,json}`` (per area and pooled per sp
 seeds, total route length, AST, %S without intervention and %S reached by the mission's end, NIR and
 NIR with traffic, each with its interval, distance, interventions, traffic, goals reached),
 ``reasons.{csv,md}`` (interventions per reason, robot and traffic, per split and method),
-``ratios.{csv,md}`` (each method's NIR over geometric-only's with a paired interval),
+``ratios.{csv,md}`` (each method's NIR over geometric-only's, and CREStE's over CREStE w/o counterfactuals',
+with paired intervals), ``runs.{csv,md}`` (one row per run: mission, method, seed, interventions by reason),
 ``table3.{csv,md,json}`` (the long mission), ``figures/{scope}/{mission}.png`` (one figure per mission:
 a panel per method, first seed), ``replays/{scope}/{method}_{mission}_s{seed}.{npz,json}`` and
 ``summary.json``.
@@ -140,6 +141,9 @@ class EvaluationResult:
     """``{(scope, method, mission, seed index): log}`` of every run."""
     wall_s: float = 0.0
     """Wall time of the whole comparison, seconds."""
+    cf_ratios: dict[str, tuple[float, float, float]] = field(default_factory=dict)
+    """``{split label: (NIR of CREStE over CREStE w/o counterfactuals, lo, hi)}`` on the same missions, when both
+    ran: what the counterfactuals add in closed loop."""
 
 
 def _resolve(spec: str) -> Callable[[Path], RewardModel]:
@@ -656,6 +660,7 @@ def run_comparison(
     pooled: dict[str, dict[str, MissionMetrics]] = {}
     intervals: dict[str, dict[str, dict[str, tuple[float, float]]]] = {}
     ratios: dict[str, dict[str, tuple[float, float, float]]] = {}
+    cf_ratios: dict[str, tuple[float, float, float]] = {}
     area_scopes = [sc for sc, _ in scopes if sc.name != "long_mission"]
 
     def add_row(
@@ -690,28 +695,33 @@ def run_comparison(
             rs = [x for sc in scs for x in per_run[sc.name][method]] if have else None
             add_row("all", label, label, method, unit, strata, rs, sum(route_len[sc.name] for sc in scs),
                     f"{sum(sc.count for sc in scs)}x{seeds}")  # fmt: skip
+        strata = [sc.name for sc in scs for _ in range(sc.count)]
         if "geometric" in run_methods:
             base = [x for sc in scs for x in per_mission[sc.name]["geometric"]]
-            strata = [sc.name for sc in scs for _ in range(sc.count)]
             for method in run_methods:
                 if method != "geometric":
                     mine = [x for sc in scs for x in per_mission[sc.name][method]]
                     ratios.setdefault(label, {})[method] = bootstrap_ratio(
                         mine, base, strata=strata, n_boot=n_boot, seed=seed
                     )
+        if "creste" in run_methods and "creste_nocf" in run_methods:
+            # what the counterfactuals add, paired on the same missions (below 1: fewer interventions)
+            cf_ratios[label] = bootstrap_ratio([x for sc in scs for x in per_mission[sc.name]["creste"]],
+                                               [x for sc in scs for x in per_mission[sc.name]["creste_nocf"]],
+                                               strata=strata, n_boot=n_boot, seed=seed)  # fmt: skip
     files: dict[str, Path] = {}
     if rows:
         title = "Table I: closed-loop missions (AST s, %S, NIR per 100 m)"
         files |= _write_tables(rows, out / "table1", title, _TABLE_NOTES)
         files["table1.json"] = atomic_save_json(out / "table1.json", {"rows": numeric})
         files |= _write_reason_table(pooled, run_methods, out / "reasons")
-        if ratios:
-            rrows = [
-                {"split": sp, "method": METHOD_LABELS.get(m, m), "NIR_ratio_to_geometric": _with_ci(r, (lo, hi), 2)}
-                for sp, d in ratios.items()
-                for m, (r, lo, hi) in d.items()
-            ]
-            title = "NIR relative to geometric-only (LiDAR), paired bootstrap 95 %"
+        if ratios or cf_ratios:
+            over = METHOD_LABELS["geometric"]
+            rrows = [{"split": sp, "method": METHOD_LABELS.get(m, m), "over": over, "NIR_ratio": _with_ci(r, (lo, hi), 2)}
+                     for sp, d in ratios.items() for m, (r, lo, hi) in d.items()]  # fmt: skip
+            rrows += [{"split": sp, "method": METHOD_LABELS["creste"], "over": METHOD_LABELS["creste_nocf"],
+                       "NIR_ratio": _with_ci(r, (lo, hi), 2)} for sp, (r, lo, hi) in cf_ratios.items()]  # fmt: skip
+            title = "NIR of one method over another on the same missions, paired bootstrap 95 %"
             files |= _write_tables(rrows, out / "ratios", title)
 
     rows3: list[dict[str, str]] = []
@@ -730,6 +740,8 @@ def run_comparison(
         files |= _write_tables(rows3, out / "table3", f"Table III: one long mission (>= {long_min:.0f} m)")
         files["table3.json"] = atomic_save_json(out / "table3.json", {"rows": num3})
 
+    if logs:
+        files |= _write_tables(_run_rows(logs), out / "runs", "Every run: one mission, one method, one seed")
     wall = time.perf_counter() - t_start
     summary = {
         "seed": seed, "seeds": seeds, "areas": list(areas), "methods": list(methods), "ran": run_methods,
@@ -741,11 +753,27 @@ def run_comparison(
         "run_wall_s_by_scope": run_wall, "run_cpu_s_by_scope": run_cpu, "run_cpu_s": sum(run_cpu.values()),
         "runs_wall_s": t_runs, "wall_s": wall,
         "nir_ratio_to_geometric": {sp: {m: list(v) for m, v in d.items()} for sp, d in ratios.items()},
+        "nir_ratio_creste_to_nocf": {sp: list(v) for sp, v in cf_ratios.items()},
         "table1": rows, "table3": rows3,
     }  # fmt: skip
     files["summary.json"] = atomic_save_json(out / "summary.json", _json_safe(summary))
     log.info("evaluate: %d runs in %.0f s (%.0f s with tables and figures)", len(runs), t_runs, wall)
-    return EvaluationResult(rows, rows3, files, figs, pooled, intervals, ratios, logs, wall)
+    return EvaluationResult(rows, rows3, files, figs, pooled, intervals, ratios, logs, wall, cf_ratios)
+
+
+def _run_rows(logs: dict[tuple[str, str, int, int], MissionLog]) -> list[dict[str, str]]:
+    """One row per run (scope, mission, method, seed index), in a stable order: what a paired comparison
+    between two evaluations of the same missions needs."""
+    rows = []
+    for (scope, method, k, i), mlog in sorted(logs.items()):
+        m = mission_metrics(mlog)
+        rows.append({
+            "scope": scope, "mission": mlog.mission.name, "method": method, "seed_index": str(i),
+            "distance_m": f"{m.distance_m:.1f}", "interventions": str(m.interventions), "traffic": str(m.traffic),
+            "nir": f"{m.nir:.3f}", "pct_subgoals": f"{m.pct_subgoals:.1f}", "goal_reached": str(m.successes),
+            "by_reason": ";".join(f"{r}:{n}" for r, n in sorted(m.by_reason.items())),
+        })  # fmt: skip
+    return rows
 
 
 def _json_safe(x):

@@ -70,7 +70,14 @@ def test_table_rows_reasons_figures_and_replays(tmp_path, monkeypatch):
     assert [r["method"] for r in reasons] == [METHOD_LABELS[m] for m in ("geometric_ideal", "oracle_ideal", "creste")]
     assert {"lethal", "road", "grass_dirt", "no_progress", "no_arc", "robot_total", "traffic_total"} <= set(reasons[0])
     ratios = list(csv.DictReader((tmp_path / "ratios.csv").open())) if (tmp_path / "ratios.csv").exists() else []
-    assert ratios == []  # no geometric (LiDAR) baseline ran: no ratios
+    assert ratios == []  # no geometric (LiDAR) baseline ran, nor a CREStE w/o counterfactuals: no ratios
+    runs = list(csv.DictReader((tmp_path / "runs.csv").open()))
+    assert [r["method"] for r in runs] == sorted(("geometric_ideal", "oracle_ideal", "creste"))  # one mission, seed
+    for r in runs:
+        assert int(r["interventions"]) == sum(int(x.split(":")[1]) for x in r["by_reason"].split(";") if x)
+        pooled = res.metrics["kamppi"][r["method"]]
+        assert int(r["interventions"]) == pooled.interventions and float(r["distance_m"]) == pytest.approx(
+            pooled.distance_m, abs=0.05)
     assert len(res.figures) == 1 and res.figures[0].stat().st_size > 10_000  # one figure per mission
     assert len(list((tmp_path / "replays" / "kamppi").glob("*.npz"))) == 3
     summary = json.loads((tmp_path / "summary.json").read_text())
@@ -92,6 +99,25 @@ def test_parallel_run_equals_the_serial_run(tmp_path, monkeypatch):
         np.testing.assert_array_equal(a.arc_index, b.arc_index)
         assert a.interventions == b.interventions and a.distance_m == b.distance_m
     assert serial.table1 == parallel.table1
+
+
+@pytest.mark.slow
+def test_counterfactual_ratio_pairs_the_same_missions(tmp_path, monkeypatch):
+    """Two identical rewards as CREStE and CREStE w/o counterfactuals drive identically: the paired ratio is 1."""
+    monkeypatch.setenv("CRESTE_LAB_FAST", "1")
+    res = run_comparison(
+        tmp_path, areas=("kluuvi",), methods=("geometric", "creste_nocf", "creste"), long_mission=False,
+        figures=False, replays=False, n_boot=200, sensor=SensorGeometryConfig(period_ticks=20),
+        reward_models={"creste": _PavingReward(), "creste_nocf": _PavingReward()},
+    )  # fmt: skip
+    assert set(res.ratios["in-distribution"]) == {"creste_nocf", "creste"}
+    r, lo, hi = res.cf_ratios["in-distribution"]
+    if res.metrics["kluuvi"]["creste"].interventions:
+        assert r == lo == hi == 1.0
+    else:
+        assert np.isnan(r)  # 0 / 0
+    rows = list(csv.DictReader((tmp_path / "ratios.csv").open()))
+    assert [(x["method"], x["over"]) for x in rows][-1] == (METHOD_LABELS["creste"], METHOD_LABELS["creste_nocf"])
 
 
 def test_exceptions(tmp_path):
