@@ -76,6 +76,8 @@ def main() -> None:
                     help="IrlConfig.cf_rank_between_weight: pairs of rejected candidates ordered by severity (default: the preset's)")
     ap.add_argument("--rank-push", choices=("both", "worse"), default=None,
                     help="IrlConfig.cf_rank_between_push (default: the preset's)")
+    ap.add_argument("--rank-margin", type=float, default=None, help="IrlConfig.cf_rank_margin (default: the preset's)")
+    ap.add_argument("--rank-shift", type=int, choices=(0, 1), default=None, help="IrlConfig.cf_rank_shift (default: the preset's)")
     ap.add_argument("--epochs", type=int, default=4, help="Phase III epochs")
     ap.add_argument("--save", type=Path, default=None, help="write the Phase III checkpoint here")
     ap.add_argument("--out", type=Path, required=True)
@@ -117,7 +119,9 @@ def main() -> None:
     irl3 = dataclasses.replace(cfg.irl, alpha=cfg.active.phase3_alpha if args.alpha is None else args.alpha,
                                epochs=args.epochs)  # fmt: skip
     ranking = {"cf_rank_weight": args.rank_weight, "cf_rank_temperature": args.rank_temperature,
-               "cf_rank_between_push": args.rank_push, "cf_rank_between_weight": args.rank_between}  # fmt: skip
+               "cf_rank_between_push": args.rank_push, "cf_rank_between_weight": args.rank_between,
+               "cf_rank_margin": args.rank_margin,
+               "cf_rank_shift": None if args.rank_shift is None else bool(args.rank_shift)}  # fmt: skip
     irl3 = dataclasses.replace(irl3, **{k: v for k, v in ranking.items() if v is not None})
     paths = weights_k = levels = None
     if irl3.cf_rank_weight > 0:

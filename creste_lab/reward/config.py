@@ -178,6 +178,12 @@ class IrlConfig:
     the worse (see :func:`~creste_lab.reward.irl.counterfactual_ranking_loss`). Measured on held-out windows
     (seed 1, ``docs/experiments/2026-12-17-ranking-term.md``): "worse" lets the whole reward drift down and ranks
     cells 0.438 against 0.933 for "both"; kept for the comparison."""
+    cf_rank_margin: float = 0.0
+    """μ of the ranking term's expert pairs, reward per expert cell: a rejected candidate of severity ℓ must lose
+    to the expert by μ·ℓ before its pair stops pushing (0 = plain Bradley–Terry)."""
+    cf_rank_shift: bool = False
+    """Rank returns of the reward shifted to max 0 over the FOV (what VI and the planner see: a longer candidate
+    costs more) instead of the raw reward."""
     grad_penalty_weight: float = 1.0
     """α_reg of the two-sided gradient penalty (paper 1.0; reference configs 0.01 or 1e−4)."""
     smooth_weight: float = 4.0
@@ -215,7 +221,7 @@ class IrlConfig:
             raise ValueError(f"IrlConfig.cf_rank_between_push must be 'both' or 'worse', got {self.cf_rank_between_push!r}")
         if not self.cf_rank_temperature > 0:
             raise ValueError(f"IrlConfig.cf_rank_temperature must be > 0, got {self.cf_rank_temperature}")
-        for name in ("maxent_weight", "cf_rank_weight", "cf_rank_between_weight", "grad_penalty_weight", "smooth_weight", "lr", "weight_decay"):
+        for name in ("maxent_weight", "cf_rank_weight", "cf_rank_between_weight", "cf_rank_margin", "grad_penalty_weight", "smooth_weight", "lr", "weight_decay"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"IrlConfig.{name} must be >= 0, got {getattr(self, name)}")
 

@@ -173,6 +173,8 @@ def counterfactual_ranking_loss(
     cf_levels: Tensor | None = None,
     between_weight: float = 0.0,
     between_push: str = "both",
+    margin: float = 0.0,
+    shift: bool = False,
 ) -> Tensor:
     """Per-trajectory ranking of the expert over its rejected counterfactuals (Bradley–Terry).
 
@@ -202,6 +204,15 @@ def counterfactual_ranking_loss(
         between_push: ``"both"`` (Bradley–Terry: the better candidate is raised as the worse is lowered) or
             ``"worse"`` (the better candidate's return is held constant: a road crossing is pushed below a grass
             cut without the grass cut being raised).
+        margin: μ ≥ 0, reward per expert cell: the expert pairs ask for ``R_E − R_k ≥ μ · level_k`` (level 1
+            without ``cf_levels``), i.e. ``softplus((R_k − R_E + μ·level_k) / τ)``: a rejected candidate must
+            lose to the expert by a gap that grows with its severity, so a road crossing is ordered below a
+            grass cut through the expert alone, without raising the grass cut.
+        shift: compare returns of ``r − max r`` (the maximum over the mask, per window, held constant), the
+            reward soft value iteration and the planner's calibrated cost see: every cell then costs, so a
+            candidate longer than the expert loses by its length and a shortcut has to be paid for by its
+            cells. Without it the returns use ``r`` as it is: where the reward is positive a detour gains by its
+            length and a shortcut loses by its shortness whatever it crosses.
 
     Returns:
         Scalar loss.
@@ -218,6 +229,8 @@ def counterfactual_ranking_loss(
     """
     if not temperature > 0:
         raise ValueError(f"counterfactual_ranking_loss: temperature must be > 0, got {temperature}")
+    if not margin >= 0:
+        raise ValueError(f"counterfactual_ranking_loss: margin must be >= 0, got {margin}")
     if reward.ndim != 3 or expert_visits.shape != reward.shape:
         raise ValueError(f"counterfactual_ranking_loss: reward {tuple(reward.shape)} and expert_visits "
                          f"{tuple(expert_visits.shape)} must be the same (B, H, W)")  # fmt: skip
@@ -230,17 +243,24 @@ def counterfactual_ranking_loss(
                          f"{tuple(cf_paths.shape[:2])}")  # fmt: skip
     m = torch.ones(H, W, dtype=reward.dtype) if mask is None else mask.to(reward.dtype)
     e = (expert_visits.detach() > 0).to(reward.dtype) * m
+    if shift:
+        inside = m > 0
+        top = torch.where(inside, reward.detach(), torch.full_like(reward, -math.inf)).amax(dim=(1, 2), keepdim=True)
+        reward = reward - torch.where(torch.isfinite(top), top, torch.zeros_like(top))
     n_e = e.sum(dim=(1, 2)).clamp(min=1.0)
     r_e = (e * reward).sum(dim=(1, 2)) / n_e
     s = cf_paths.detach().to(reward.dtype) * m
     r_k = torch.einsum("bkhw,bhw->bk", s, reward) / n_e[:, None]
     w = cf_weights.detach().to(reward.dtype)
-    per = (w * torch.nn.functional.softplus((r_k - r_e[:, None]) / temperature)).sum(1)
+    if cf_levels is not None and tuple(cf_levels.shape) != tuple(w.shape):
+        raise ValueError(f"counterfactual_ranking_loss: cf_levels {tuple(cf_levels.shape)} must be {tuple(w.shape)}")
+    gap = 0.0
+    if margin > 0:
+        gap = margin * (torch.ones_like(w) if cf_levels is None else cf_levels.detach().to(reward.dtype))
+    per = (w * torch.nn.functional.softplus((r_k - r_e[:, None] + gap) / temperature)).sum(1)
     count = (w > 0).sum(1).clamp(min=1).to(reward.dtype)
     loss = per / count
     if cf_levels is not None and between_weight > 0:
-        if tuple(cf_levels.shape) != tuple(w.shape):
-            raise ValueError(f"counterfactual_ranking_loss: cf_levels {tuple(cf_levels.shape)} must be {tuple(w.shape)}")
         lv = cf_levels.detach().to(reward.dtype)
         real = w > 0
         # pair (i, j): i better (lower severity) than j, both real candidates of the window
@@ -434,7 +454,8 @@ def irl_step(
         rank = counterfactual_ranking_loss(reward, expert_visits, cf_paths, cf_weights, mask=mask,
                                            temperature=cfg.cf_rank_temperature, cf_levels=cf_levels,
                                            between_weight=cfg.cf_rank_between_weight,
-                                           between_push=cfg.cf_rank_between_push)  # fmt: skip
+                                           between_push=cfg.cf_rank_between_push,
+                                           margin=cfg.cf_rank_margin, shift=cfg.cf_rank_shift)  # fmt: skip
         loss = loss + cfg.cf_rank_weight * rank
         rank = rank.detach()
     return IrlStep(loss, vis.detach(), gp.detach(), sm.detach(), reward.detach(), policy, visits, expert_visits, cf_visits,

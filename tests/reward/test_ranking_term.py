@@ -49,6 +49,41 @@ class TestRankingLoss:
             counterfactual_ranking_loss(r, e, s, w, temperature=0.1).backward()
         assert float(far.grad.abs().max()) < 1e-5 < float(close.grad.abs().max())
 
+    def test_margin_grows_with_severity(self) -> None:
+        e, s, w = _line()
+        r = torch.tensor([[[0.2, 0.5, -0.3, 9.0]]])  # R_S − R_E = −0.25 per expert cell
+        no_levels = counterfactual_ranking_loss(r, e, s, w, temperature=0.5, margin=0.1)
+        assert float(no_levels) == pytest.approx(math.log1p(math.exp((-0.25 + 0.1) / 0.5)), rel=1e-6)  # level 1
+        road = counterfactual_ranking_loss(r, e, s, w, temperature=0.5, margin=0.1, cf_levels=torch.tensor([[2.0]]))
+        assert float(road) == pytest.approx(math.log1p(math.exp((-0.25 + 0.2) / 0.5)), rel=1e-6)
+        # a pair ordered by a few τ but by less than its gap still pushes; past the gap it stops
+        far = torch.tensor([[[0.0, 0.0, -3.0, 0.0]]], requires_grad=True)
+        counterfactual_ranking_loss(far, e, s, w, temperature=0.1, margin=2.0).backward()  # R_E − R_S = 1.5 < 2
+        assert float(far.grad.abs().max()) > 1.0
+        with pytest.raises(ValueError, match="margin"):
+            counterfactual_ranking_loss(r, e, s, w, margin=-0.1)
+
+    def test_shift_makes_the_returns_costs(self) -> None:
+        e = torch.tensor([[[1.0, 1.0, 0.0, 0.0]]])
+        longer = torch.tensor([[[[0.0, 1.0, 1.0, 1.0]]]])  # 3 cells against the expert's 2
+        r = torch.tensor([[[0.2, 0.5, -0.3, 9.0]]])
+        w = torch.ones(1, 1)
+        # raw: R_S − R_E = (0.5 − 0.3 + 9 − 0.2 − 0.5) / 2 = 4.25 — the longer candidate wins on a positive reward;
+        # shifted by max r = 9: (−8.5 − 9.3 + 0 + 8.8 + 8.5) / 2 = −0.25
+        raw = counterfactual_ranking_loss(r, e, longer, w, temperature=0.5)
+        assert float(raw) == pytest.approx(math.log1p(math.exp(4.25 / 0.5)), rel=1e-6)
+        shifted = counterfactual_ranking_loss(r, e, longer, w, temperature=0.5, shift=True)
+        assert float(shifted) == pytest.approx(math.log1p(math.exp(-0.25 / 0.5)), rel=1e-6)
+        # invariant to the reward's level, as value iteration and the calibrated planner are
+        up = counterfactual_ranking_loss(r + 3.0, e, longer, w, temperature=0.5, shift=True)
+        assert float(up) == pytest.approx(float(shifted), rel=1e-6)
+        assert float(counterfactual_ranking_loss(r + 3.0, e, longer, w, temperature=0.5)) != pytest.approx(float(raw))
+        # the maximum is taken inside the mask only
+        m = torch.tensor([[1.0, 1.0, 1.0, 0.0]])
+        masked = counterfactual_ranking_loss(r, e, longer, w, temperature=0.5, shift=True, mask=m)
+        # max 0.5 in the mask: R_S − R_E = ((0 − 0.8) − (−0.3 + 0)) / 2 over the candidate's cells 1, 2 in the mask
+        assert float(masked) == pytest.approx(math.log1p(math.exp(-0.25 / 0.5)), rel=1e-6)
+
     def test_padding_and_weights(self) -> None:
         e, s, w = _line()
         r = torch.tensor([[[0.3, 0.1, 0.4, 0.0]]])
