@@ -78,6 +78,7 @@ def main() -> None:
                     help="IrlConfig.cf_rank_between_push (default: the preset's)")
     ap.add_argument("--rank-margin", type=float, default=None, help="IrlConfig.cf_rank_margin (default: the preset's)")
     ap.add_argument("--rank-shift", type=int, choices=(0, 1), default=None, help="IrlConfig.cf_rank_shift (default: the preset's)")
+    ap.add_argument("--warm", action="store_true", help="start Phase III from the seed's Phase I network (default: from scratch)")
     ap.add_argument("--epochs", type=int, default=4, help="Phase III epochs")
     ap.add_argument("--save", type=Path, default=None, help="write the Phase III checkpoint here")
     ap.add_argument("--out", type=Path, required=True)
@@ -135,7 +136,8 @@ def main() -> None:
     init = args.seed if args.init is None else args.init
     t = time.perf_counter()
     res = train_reward_model(train, irl3, cfg.msfcn, generator=torch.Generator().manual_seed(init), cf_visits=visits,
-                             cf_paths=paths, cf_weights=weights_k, cf_levels=levels, out_dir=args.save)  # fmt: skip
+                             cf_paths=paths, cf_weights=weights_k, cf_levels=levels, out_dir=args.save,
+                             model=load_checkpoint(seed_dir / "phase1").train() if args.warm else None)  # fmt: skip
     s = _score(predict_reward(res.model, held.features), held, cfg, anns)
     s.update(train_s=time.perf_counter() - t, rho_s=shares)
     args.out.write_text(json.dumps(s, indent=1, default=float))

@@ -42,6 +42,7 @@ import dataclasses
 import json
 import statistics
 import time
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -126,7 +127,7 @@ def conv_flops(pipe: CrestePipeline, frame) -> float:
     return float(sum(n for op, n in fc.get_flop_counts()["Global"].items() if "convolution" in str(op)))
 
 
-def chain_table(preset: str, repeats: int, compile_ok: bool) -> list[dict]:
+def chain_table(preset: str, repeats: int, compile_ok: bool, only: Sequence[str] | None = None) -> list[dict]:
     frame = _frame(preset)
     enc, contract, reward, pc, what = _models(preset, frame)
     variants = [("fp32 eager", RuntimeConfig(precision="fp32")), ("fp32 + channels-last", RuntimeConfig(precision="fp32", channels_last=True)),
@@ -135,6 +136,11 @@ def chain_table(preset: str, repeats: int, compile_ok: bool) -> list[dict]:
     if compile_ok:
         variants += [("fp32 compiled", RuntimeConfig(precision="fp32", compile=True)),
                      ("bf16 + cl compiled", RuntimeConfig(precision="bf16", channels_last=True, compile=True))]  # fmt: skip
+    if only:
+        unknown = set(only) - {n for n, _ in variants}
+        if unknown:
+            raise SystemExit(f"--variants: unknown {sorted(unknown)}; choose from {[n for n, _ in variants]}")
+        variants = [v for v in variants if v[0] in only or v[0] == "fp32 eager"]  # the baseline of every ratio
     rows = []
     flops = None
     for name, rc in variants:
@@ -195,6 +201,9 @@ def main() -> None:
     ap.add_argument("--no-compile", action="store_true")
     ap.add_argument("--compile-presets", nargs="+", default=["lab"],
                     help="presets that also get the compiled rows (compiling the paper model takes many minutes on 2 cores)")
+    ap.add_argument("--variants", nargs="+", default=None,
+                    help="only these rows (fp32 eager is always timed: it is every ratio's baseline), e.g. skip the bf16 "
+                         "rows of the paper preset on a CPU without bf16 units, where each takes minutes")
     ap.add_argument("--json", default=None, help="also write the rows to this JSON file")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -208,7 +217,7 @@ def main() -> None:
           + (f", bf16 {peak_bf16:.1f} GFLOP/s" if peak_bf16 else " (bf16 not measured: no bf16 units)"))  # fmt: skip
     chain: list[dict] = []
     for p in args.presets:
-        chain += chain_table(p, args.repeats, compile_ok and p in args.compile_presets)
+        chain += chain_table(p, args.repeats, compile_ok and p in args.compile_presets, args.variants)
     for r in chain:
         r["conv_gflops"] = r["conv_gflop"] / ((r["perception"] + r["reward"]) / 1e3)
         r["fraction_of_fp32_peak"] = r["conv_gflops"] / peak
