@@ -376,7 +376,7 @@ REWARD_PRESETS: dict[str, RewardConfig] = {
     "lab": RewardConfig(
         preset="lab",
         msfcn=MsfcnConfig(prepool=(32, 16), skip=(16, 8), trunk=(16, 16)),
-        irl=IrlConfig(epochs=4, lr=2e-3, cf_rank_weight=1.0, cf_rank_between_weight=1.0),
+        irl=IrlConfig(epochs=4, lr=2e-3, cf_rank_weight=1.0, cf_rank_between_weight=1.0, cf_rank_temperature=0.3),
         demos=DemoConfig(routes_per_area=25),
         counterfactuals=CounterfactualConfig(offset_mean_m=2.0, offset_std_m=1.0),
         active=ActiveConfig(phase1_epochs=4, phase3_epochs=4, select_hausdorff_m=0.0, max_selected=400,
@@ -390,10 +390,10 @@ N(±1 m, 0.5 m) mostly stays on the sidewalk and its grass verge), costly detour
 lethal mistakes, and the 400 windows whose plan strays farthest annotated per round (not only those straying
 more than 1 m, which were 38–54 of ~820 and too few for Phase III to see the road in every run). Phase III
 learns from the labels through the per-trajectory ranking term (the expert above each rejected candidate, and
-a grass cut above a road crossing; ``cf_rank_weight = cf_rank_between_weight = 1``) instead of the paper's
-α·ρ_S (α = 0): on 3 seeds, held-out within-frame ranking 0.933 against 0.843 with α = 0.5, though in closed loop
-not yet better than Phase I (measured in ``docs/reward.md`` §3.1 and §5). The ``paper`` preset keeps α = 0.5 and
-no ranking term."""
+a grass cut above a road crossing; ``cf_rank_weight = cf_rank_between_weight = 1``, τ = 0.3) instead of the
+paper's α·ρ_S (α = 0): on 3 seeds, held-out within-frame ranking 0.931 against 0.843 with α = 0.5; in closed loop
+level with Phase I, not better (measured in ``docs/reward.md`` §3.1 and §5). The ``paper`` preset keeps α = 0.5
+and no ranking term."""
 
 
 def get_reward_preset(name: str, *, quick: bool | None = None) -> RewardConfig:
