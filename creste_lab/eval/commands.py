@@ -643,11 +643,12 @@ def run_comparison(
     # Per-mission metrics (seeds pooled), per scope and method.
     per_mission: dict[str, dict[str, list[MissionMetrics]]] = {}
     per_run: dict[str, dict[str, list[MissionMetrics]]] = {}
+    run_metrics = {key: mission_metrics(mlog) for key, mlog in logs.items()}
     for sc, n_seeds in scopes:
         for method in run_methods:
             ms, rs = [], []
             for k in range(sc.count):
-                mk = [mission_metrics(logs[(sc.name, method, k, i)]) for i in range(n_seeds)]
+                mk = [run_metrics[(sc.name, method, k, i)] for i in range(n_seeds)]
                 rs += mk
                 ms.append(aggregate(mk))
             per_mission.setdefault(sc.name, {})[method] = ms
@@ -717,7 +718,8 @@ def run_comparison(
         files |= _write_reason_table(pooled, run_methods, out / "reasons")
         if ratios or cf_ratios:
             over = METHOD_LABELS["geometric"]
-            rrows = [{"split": sp, "method": METHOD_LABELS.get(m, m), "over": over, "NIR_ratio": _with_ci(r, (lo, hi), 2)}
+            rrows = [{"split": sp, "method": METHOD_LABELS.get(m, m), "over": over,
+                      "NIR_ratio": _with_ci(r, (lo, hi), 2)}
                      for sp, d in ratios.items() for m, (r, lo, hi) in d.items()]  # fmt: skip
             rrows += [{"split": sp, "method": METHOD_LABELS["creste"], "over": METHOD_LABELS["creste_nocf"],
                        "NIR_ratio": _with_ci(r, (lo, hi), 2)} for sp, (r, lo, hi) in cf_ratios.items()]  # fmt: skip
@@ -741,7 +743,8 @@ def run_comparison(
         files["table3.json"] = atomic_save_json(out / "table3.json", {"rows": num3})
 
     if logs:
-        files |= _write_tables(_run_rows(logs), out / "runs", "Every run: one mission, one method, one seed")
+        title = "Every run: one mission, one method, one seed"
+        files |= _write_tables(_run_rows(logs, run_metrics), out / "runs", title)
     wall = time.perf_counter() - t_start
     summary = {
         "seed": seed, "seeds": seeds, "areas": list(areas), "methods": list(methods), "ran": run_methods,
@@ -761,12 +764,13 @@ def run_comparison(
     return EvaluationResult(rows, rows3, files, figs, pooled, intervals, ratios, logs, wall, cf_ratios)
 
 
-def _run_rows(logs: dict[tuple[str, str, int, int], MissionLog]) -> list[dict[str, str]]:
+def _run_rows(logs: dict[tuple[str, str, int, int], MissionLog],
+              metrics: dict[tuple[str, str, int, int], MissionMetrics]) -> list[dict[str, str]]:  # fmt: skip
     """One row per run (scope, mission, method, seed index), in a stable order: what a paired comparison
     between two evaluations of the same missions needs."""
     rows = []
-    for (scope, method, k, i), mlog in sorted(logs.items()):
-        m = mission_metrics(mlog)
+    for key, mlog in sorted(logs.items()):
+        (scope, method, _k, i), m = key, metrics[key]
         rows.append({
             "scope": scope, "mission": mlog.mission.name, "method": method, "seed_index": str(i),
             "distance_m": f"{m.distance_m:.1f}", "interventions": str(m.interventions), "traffic": str(m.traffic),
