@@ -74,7 +74,7 @@ def main() -> None:
     ap.add_argument("--rank-temperature", type=float, default=None, help="IrlConfig.cf_rank_temperature (default: the preset's)")
     ap.add_argument("--rank-between", type=float, default=None,
                     help="IrlConfig.cf_rank_between_weight: pairs of rejected candidates ordered by severity (default: the preset's)")
-    ap.add_argument("--rank-push", choices=("both", "worse"), default=None,
+    ap.add_argument("--rank-push", choices=("both", "worse", "exclusive"), default=None,
                     help="IrlConfig.cf_rank_between_push (default: the preset's)")
     ap.add_argument("--rank-margin", type=float, default=None, help="IrlConfig.cf_rank_margin (default: the preset's)")
     ap.add_argument("--rank-shift", type=int, choices=(0, 1), default=None, help="IrlConfig.cf_rank_shift (default: the preset's)")

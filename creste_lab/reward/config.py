@@ -175,9 +175,10 @@ class IrlConfig:
     (:attr:`ActiveConfig.reason_levels`); 0 = off."""
     cf_rank_between_push: str = "both"
     """``"both"``: a between pair raises the better candidate as it lowers the worse; ``"worse"``: it only lowers
-    the worse (see :func:`~creste_lab.reward.irl.counterfactual_ranking_loss`). Measured on held-out windows
-    (seed 1, ``docs/experiments/2026-12-17-ranking-term.md``): "worse" lets the whole reward drift down and ranks
-    cells 0.438 against 0.933 for "both"; kept for the comparison."""
+    the worse, the cells it shares with the better one included; ``"exclusive"``: it only lowers the cells the
+    worse one crosses alone (see :func:`~creste_lab.reward.irl.counterfactual_ranking_loss`). Measured on
+    held-out windows (seed 1, ``docs/experiments/2026-12-17-ranking-term.md``): "worse" lowers the paving every
+    candidate starts on and ranks cells 0.438 against 0.933 for "both"; kept for the comparison."""
     cf_rank_margin: float = 0.0
     """μ of the ranking term's expert pairs, reward per expert cell: a rejected candidate of severity ℓ must lose
     to the expert by μ·ℓ before its pair stops pushing (0 = plain Bradley–Terry)."""
@@ -217,8 +218,9 @@ class IrlConfig:
             raise ValueError(f"IrlConfig.alpha must be in [0, 1], got {self.alpha}")
         if self.vi_iters < 1 or self.horizon < 1 or self.epochs < 0 or self.batch_size < 1:
             raise ValueError("IrlConfig: vi_iters, horizon and batch_size must be >= 1 and epochs >= 0")
-        if self.cf_rank_between_push not in ("both", "worse"):
-            raise ValueError(f"IrlConfig.cf_rank_between_push must be 'both' or 'worse', got {self.cf_rank_between_push!r}")
+        if self.cf_rank_between_push not in ("both", "worse", "exclusive"):
+            raise ValueError("IrlConfig.cf_rank_between_push must be 'both', 'worse' or 'exclusive', "
+                             f"got {self.cf_rank_between_push!r}")  # fmt: skip
         if not self.cf_rank_temperature > 0:
             raise ValueError(f"IrlConfig.cf_rank_temperature must be > 0, got {self.cf_rank_temperature}")
         for name in ("maxent_weight", "cf_rank_weight", "cf_rank_between_weight", "cf_rank_margin", "grad_penalty_weight", "smooth_weight", "lr", "weight_decay"):

@@ -162,6 +162,10 @@ def maxent_loss(reward: Tensor, expert_visits: Tensor, policy_visits: Tensor, *,
     return irl_visitation_loss(reward, expert_visits, policy_visits, None, alpha=0.0, mask=mask)
 
 
+BETWEEN_PUSH = ("both", "worse", "exclusive")
+"""How the between-candidate pairs of :func:`counterfactual_ranking_loss` push (its ``between_push``)."""
+
+
 def counterfactual_ranking_loss(
     reward: Tensor,
     expert_visits: Tensor,
@@ -201,9 +205,12 @@ def counterfactual_ranking_loss(
         temperature: τ, reward per expert cell.
         cf_levels: (B, K) severity of each rejected candidate (higher is worse), or None.
         between_weight: weight of the between-candidate pairs (0: expert pairs only).
-        between_push: ``"both"`` (Bradley–Terry: the better candidate is raised as the worse is lowered) or
-            ``"worse"`` (the better candidate's return is held constant: a road crossing is pushed below a grass
-            cut without the grass cut being raised).
+        between_push: ``"both"`` (Bradley–Terry: the better candidate is raised as the worse is lowered),
+            ``"worse"`` (the better candidate's return is held constant, so every cell of the worse one is
+            lowered, the cells the two share included) or ``"exclusive"`` (the better candidate is held
+            constant and the gradient reaches only the cells the worse candidate crosses and the better one
+            does not: a road crossing is pushed below a grass cut without raising the grass or lowering the
+            paving they share). The loss's value is the same in all three.
         margin: μ ≥ 0, reward per expert cell: the expert pairs ask for ``R_E − R_k ≥ μ · level_k`` (level 1
             without ``cf_levels``), i.e. ``softplus((R_k − R_E + μ·level_k) / τ)``: a rejected candidate must
             lose to the expert by a gap that grows with its severity, so a road crossing is ordered below a
@@ -265,10 +272,17 @@ def counterfactual_ranking_loss(
         real = w > 0
         # pair (i, j): i better (lower severity) than j, both real candidates of the window
         ordered = (lv[:, :, None] < lv[:, None, :]) & real[:, :, None] & real[:, None, :]
-        if between_push not in ("both", "worse"):
-            raise ValueError(f"counterfactual_ranking_loss: between_push must be 'both' or 'worse', got {between_push!r}")
-        better = r_k.detach() if between_push == "worse" else r_k
-        diff = (r_k[:, None, :] - better[:, :, None]) / temperature  # R_j − R_i
+        if between_push not in BETWEEN_PUSH:
+            raise ValueError(f"counterfactual_ranking_loss: between_push must be one of {BETWEEN_PUSH}, got {between_push!r}")
+        if between_push == "exclusive":
+            # [b, i, j]: the return of the cells i and j both cross; R_j − R_i is the same without them
+            shared = torch.einsum("bihw,bjhw,bhw->bij", s, s, reward) / n_e[:, None, None]
+            worse_only = r_k[:, None, :] - shared
+            better_only = (r_k[:, :, None] - shared).detach()
+            diff = (worse_only - better_only) / temperature
+        else:
+            better = r_k.detach() if between_push == "worse" else r_k
+            diff = (r_k[:, None, :] - better[:, :, None]) / temperature  # R_j − R_i
         pairs = ordered.to(reward.dtype)
         between = (pairs * torch.nn.functional.softplus(diff)).sum(dim=(1, 2)) / pairs.sum(dim=(1, 2)).clamp(min=1.0)
         loss = loss + between_weight * between

@@ -146,6 +146,32 @@ class TestRankingLoss:
         with pytest.raises(ValueError, match="cf_rank_between_push"):
             IrlConfig(cf_rank_between_push="x")
 
+
+    def test_exclusive_push_lowers_only_the_worse_candidates_own_cells(self) -> None:
+        # cells: 0 expert, 1 shared by both candidates (paving at the start), 2 grass cut only, 3 road only
+        e = torch.tensor([[[1.0, 0.0, 0.0, 0.0]]])
+        s = torch.tensor([[[[0.0, 1.0, 1.0, 0.0]], [[0.0, 1.0, 0.0, 1.0]]]])
+        w, lv = torch.ones(1, 2), torch.tensor([[1.0, 2.0]])
+        out = {}
+        for push in ("both", "worse", "exclusive"):
+            r = torch.tensor([[[0.0, 0.5, -1.0, -0.5]]], requires_grad=True)
+            loss = counterfactual_ranking_loss(r, e, s, w, temperature=1.0, cf_levels=lv, between_weight=1.0, between_push=push)
+            loss.backward()
+            out[push] = (float(loss.detach()), r.grad[0, 0].clone())
+        # R_costly = 0.5 − 1 = −0.5, R_road = 0.5 − 0.5 = 0: the pair is out of order by 0.5
+        pair_grad = 1.0 / (1.0 + math.exp(-0.5))  # σ(0.5), ∂softplus/∂(R_road − R_costly)
+        for push in ("worse", "exclusive"):
+            assert out[push][0] == pytest.approx(out["both"][0])  # the value is the same
+        g_both, g_worse, g_excl = out["both"][1], out["worse"][1], out["exclusive"][1]
+        # the expert pairs alone on a candidate cell: 0.5 · σ(R_k − R_E) per candidate crossing it
+        expert = [0.0, 0.5 * (1 / (1 + math.exp(0.5))) + 0.5 * (1 / (1 + math.exp(0.0))),
+                  0.5 * (1 / (1 + math.exp(0.5))), 0.5 * (1 / (1 + math.exp(0.0)))]  # fmt: skip
+        assert float(g_excl[1]) == pytest.approx(expert[1])  # the shared cell is not lowered by the pair
+        assert float(g_excl[2]) == pytest.approx(expert[2])  # nor the grass cut raised
+        assert float(g_excl[3]) == pytest.approx(expert[3] + pair_grad)  # only the road cell is lowered
+        assert float(g_both[1]) == pytest.approx(expert[1])  # Bradley–Terry: the shared cell cancels too ...
+        assert float(g_both[2]) == pytest.approx(expert[2] - pair_grad)  # ... but the grass cut is raised
+        assert float(g_worse[1]) == pytest.approx(expert[1] + pair_grad)  # "worse" lowers the shared paving
     def test_exceptions(self) -> None:
         e, s, w = _line()
         r = torch.zeros(1, 1, 4)
