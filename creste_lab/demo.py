@@ -9,7 +9,8 @@ Stages (each writes its figure into ``out_dir`` and its numbers into ``metrics.j
    by the simulated operator), Phase III, and the shipped rewards scored on the same windows;
 5. **runtime** — the deployed chain streamed over the sequence (cost maps, arcs, speed, latency);
 6. **mission** — a closed-loop mission along the sample's route where every cost map comes from
-   rendered sensors through the chain, against the geometric-only baseline on the same mission.
+   rendered sensors through the chain, against the geometric-only baseline on the same mission; both
+   take their lethal mask from the same simulated LiDAR obstacle check (as in ``creste-lab evaluate``).
 
 With ``CRESTE_LAB_FAST=1`` (tests) every stage shrinks (fewer keyframes, epochs, frames, a shorter
 mission). The whole demo runs in a few minutes on 2 CPU cores.
@@ -277,10 +278,11 @@ def _mission_stage(root: Path, seq: str, pipe, out: Path, length_m: float, figs:
     import matplotlib.pyplot as plt
 
     from creste_lab.data.coda import CodaDataset
-    from creste_lab.eval.costs import AgentObstacles, GeometricCost
+    from creste_lab.eval.costs import AgentObstacles
     from creste_lab.eval.metrics import mission_metrics
     from creste_lab.eval.mission import MissionConfig, RouteProgress, mission_from_route, run_mission
     from creste_lab.eval.plots import plot_mission_map
+    from creste_lab.eval.sensor_geometry import LidarGeometryCost
     from creste_lab.runtime.closed_loop import SensorLoopCost
     from creste_lab.sim.generate import GenerateSpec, plan_drive
 
@@ -292,8 +294,11 @@ def _mission_stage(root: Path, seq: str, pipe, out: Path, length_m: float, figs:
     mission = mission_from_route("sample_route", route)
     agents = AgentObstacles(drive.agents)
     grid = pipe.spec.grid
-    sources = {"geometric": GeometricCost(drive.world, grid, agents),
-               "creste (sensors in the loop)": SensorLoopCost(pipe, drive.world, drive.agents, period_ticks=5)}  # fmt: skip
+    # Both methods avoid the obstacles one shared LiDAR check detects (the closed-loop benchmark's rule):
+    # they differ only in the cost the arcs are scored on, geometric clearance against the learned reward.
+    sources = {"geometric": LidarGeometryCost(drive.world, grid, agents),
+               "creste (sensors in the loop)": SensorLoopCost(pipe, drive.world, drive.agents, period_ticks=5,
+                                                               obstacles=LidarGeometryCost(drive.world, grid, agents))}  # fmt: skip
     fig, axes = plt.subplots(1, 2, figsize=(14, 7))
     for ax, (name, src) in zip(axes, sources.items()):
         t0 = time.perf_counter()

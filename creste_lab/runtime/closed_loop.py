@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from creste_lab.planning.navigator import CostMap
+from creste_lab.planning.navigator import CostMap, resample_bev
 from creste_lab.runtime.pipeline import CrestePipeline
 from creste_lab.types import SensorFrame
 
@@ -69,6 +69,11 @@ class SensorLoopCost:
     """Sensor-noise seed of the renders."""
     reperceive_jump_m: float = 2.0
     """Perceive at once when the robot moved farther than this since the last perception (an operator reset)."""
+    obstacles: object | None = None
+    """A :class:`~creste_lab.planning.navigator.CostSource` whose lethal mask replaces the pipeline's own
+    LiDAR obstacle check (its cost is ignored), called every tick: e.g. the closed-loop benchmark's shared
+    :class:`~creste_lab.eval.sensor_geometry.LidarGeometryCost`, so that CREStE and geometric-only avoid
+    the same detected obstacles and differ only in the cost. ``None``: the pipeline's own mask."""
     latency_ms: list[dict[str, float]] = field(default_factory=list, init=False)
     """Stage latencies of every perception."""
     _last: tuple[CostMap, np.ndarray] | None = field(default=None, init=False, repr=False)
@@ -107,4 +112,8 @@ class SensorLoopCost:
         else:
             out = warp_cost_map(self._last[0], self._last[1], pose)
         self._calls += 1
+        if self.obstacles is not None:
+            obs = self.obstacles(frame)
+            lethal = obs.lethal if obs.grid == out.grid else resample_bev(obs.lethal, obs.grid, out.grid, False)
+            out = CostMap(out.cost, np.asarray(lethal, bool), out.grid)
         return out

@@ -245,6 +245,35 @@ def test_warp_cost_map_round_trip():
     np.testing.assert_array_equal(back.cost[seen], cm.cost[seen])
 
 
+def test_sensor_loop_cost_takes_the_lethal_mask_from_shared_obstacles(pipe):
+    """With ``obstacles`` the lethal mask is the shared check's on every tick; the cost stays the chain's."""
+    from creste_lab.eval.costs import SimFrame
+    from creste_lab.planning.navigator import CostMap
+    from creste_lab.runtime.closed_loop import SensorLoopCost
+
+    g = pipe.spec.grid
+    rng = np.random.default_rng(0)
+    chain = CostMap(rng.random(g.shape).astype(np.float32), np.zeros(g.shape, bool), g)
+    chain.lethal[0, 0] = True  # the pipeline's own detection: dropped when obstacles are given
+    shared_lethal = np.zeros(g.shape, bool)
+    shared_lethal[g.shape[0] // 2, :] = True
+    calls = []
+
+    def shared(frame):
+        calls.append(frame.t_s)
+        return CostMap(np.zeros(g.shape, np.float32), shared_lethal, g)
+
+    frames = [SimFrame(0.1 * k, 0.0, 0.0, 0.0) for k in range(3)]  # standing still: the warp is the identity
+    for obstacles in (None, shared):
+        src = SensorLoopCost(pipe, None, None, period_ticks=5, obstacles=obstacles)
+        src.perceive = lambda t_s, pose: chain  # no rendering: the chain's cost map is fixed
+        maps = [src(f) for f in frames]
+        for cm in maps:
+            np.testing.assert_array_equal(cm.cost, chain.cost)
+            np.testing.assert_array_equal(cm.lethal, chain.lethal if obstacles is None else shared_lethal)
+    assert calls == [f.t_s for f in frames]  # the shared check runs every tick, between perceptions too
+
+
 def test_live_source_matches_the_generator():
     """The live world's frame 0 is the sample's frame 0 (LiDAR bit-exact; image before JPEG close)."""
     from creste_lab.runtime.sources import live_frames
