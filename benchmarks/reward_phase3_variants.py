@@ -34,12 +34,18 @@ import torch
 from reward_heldout import _score, heldout_windows  # benchmarks/ is the script's folder
 
 from creste_lab.config import get_preset
-from creste_lab.reward.active import annotate_windows, counterfactual_paths, counterfactual_visits, select_for_annotation
+from creste_lab.reward.active import (
+    annotate_policy_paths,
+    annotate_windows,
+    counterfactual_paths,
+    counterfactual_visits,
+    select_for_annotation,
+)
 from creste_lab.reward.annotations import AnnotationStore
 from creste_lab.reward.bev_inputs import STATIC_CLASSES
 from creste_lab.reward.config import get_reward_preset, reward_grid
 from creste_lab.reward.demos import build_demo_set
-from creste_lab.reward.evaluate import rollout_deviation
+from creste_lab.reward.evaluate import path_deviation, planned_paths
 from creste_lab.reward.train import load_checkpoint, predict_reward, train_reward_model
 from creste_lab.sim.areas import area_names
 
@@ -78,6 +84,9 @@ def main() -> None:
                     help="IrlConfig.cf_rank_between_push (default: the preset's)")
     ap.add_argument("--rank-margin", type=float, default=None, help="IrlConfig.cf_rank_margin (default: the preset's)")
     ap.add_argument("--rank-shift", type=int, choices=(0, 1), default=None, help="IrlConfig.cf_rank_shift (default: the preset's)")
+    ap.add_argument("--policy-candidates", action="store_true",
+                    help="add the seed's Phase I planned path to each labelled window (ActiveConfig.policy_candidates); "
+                         "needs --select and a --store (copy the plain selection's store there first to keep its labels)")
     ap.add_argument("--warm", action="store_true", help="start Phase III from the seed's Phase I network (default: from scratch)")
     ap.add_argument("--epochs", type=int, default=4, help="Phase III epochs")
     ap.add_argument("--save", type=Path, default=None, help="write the Phase III checkpoint here")
@@ -99,11 +108,17 @@ def main() -> None:
         if not args.store.exists():
             shutil.copytree(store.root, args.store)
         phase1 = load_checkpoint(seed_dir / "phase1")
-        dev = rollout_deviation(predict_reward(phase1, train.features), train, cfg.irl)
+        planned, _ = planned_paths(predict_reward(phase1, train.features), train, cfg.irl)
+        dev = path_deviation(planned, train)
         store = AnnotationStore(args.store)
-        n = annotate_windows(train, select_for_annotation(dev, -1.0, args.select), cfg, store,
-                             np.random.default_rng(args.seed + 100))  # fmt: skip
+        chosen = select_for_annotation(dev, -1.0, args.select)
+        n = annotate_windows(train, chosen, cfg, store, np.random.default_rng(args.seed + 100))
         print(f"{args.select} windows labelled ({n} new; {int((dev > 1.0).sum())} stray > 1 m)", flush=True)
+        if args.policy_candidates:
+            n = annotate_policy_paths(train, chosen, planned, cfg, store)
+            print(f"the Phase I planned path added to {n} annotations", flush=True)
+    elif args.policy_candidates:
+        ap.error("--policy-candidates needs --select")
     if args.offset_per_m is not None:
         keys = set(store.keys())
         idx = np.array([k for k in range(len(train)) if train.key(k) in keys])

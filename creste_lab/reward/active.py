@@ -26,12 +26,12 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from creste_lab.reward.annotations import BAD, AnnotationStore
+from creste_lab.reward.annotations import BAD, GOOD, AnnotationStore
 from creste_lab.reward.annotator import SimulatedAnnotator
 from creste_lab.reward.config import IrlConfig, RewardConfig
 from creste_lab.reward.counterfactuals import generate_counterfactuals
-from creste_lab.reward.demos import DemoSet, cached_world, rasterise_path
-from creste_lab.reward.evaluate import rollout_deviation
+from creste_lab.reward.demos import DemoSet, cached_world, ego_to_world, rasterise_path
+from creste_lab.reward.evaluate import path_deviation, planned_paths
 from creste_lab.reward.train import TrainResult, predict_reward, train_reward_model
 
 __all__ = [
@@ -39,6 +39,7 @@ __all__ = [
     "ActiveResult",
     "select_for_annotation",
     "annotate_windows",
+    "annotate_policy_paths",
     "CounterfactualInputs",
     "counterfactual_inputs",
     "counterfactual_paths",
@@ -117,6 +118,45 @@ def annotate_windows(
         store.save(ann)
         written += 1
     return written
+
+
+def annotate_policy_paths(
+    demos: DemoSet,
+    indices: np.ndarray,
+    paths: list[np.ndarray],
+    cfg: RewardConfig,
+    store: AnnotationStore,
+    *,
+    world_of: Callable[[str], object] = cached_world,
+) -> int:
+    """Add the current policy's own path to the annotation of each window at ``indices`` (on-policy candidates).
+
+    ``paths[k]`` is window k's planned path (:func:`~creste_lab.reward.evaluate.planned_paths` under the reward
+    of the round): where the robot would go, which is what Phase II selected the window for. The simulated
+    operator labels it against the expert like any candidate, so Phase III is told what is wrong with the
+    robot's own choice, not only with random perturbations of the expert's (the paper's operator labels the
+    robot's deviations). Windows with no annotation, annotations by a person, and paths already in the
+    annotation are left alone.
+
+    Returns:
+        Number of annotations extended.
+    """
+    added = 0
+    for k in np.asarray(indices, dtype=np.int64).tolist():
+        w = demos.windows[k]
+        path = np.asarray(paths[k], dtype=np.float64)
+        if (w.sequence, w.frame) not in store or len(path) < 2:
+            continue
+        ann = store.load(w.sequence, w.frame)
+        if ann.annotator != "simulated" or not ann.reasons or any(np.array_equal(path, t) for t in ann.trajectories):
+            continue
+        d = SimulatedAnnotator(world_of(w.area), cfg.annotator).judge(ego_to_world(w.pose_xyyaw, path),
+                                                                       ego_to_world(w.pose_xyyaw, ann.expert))  # fmt: skip
+        store.save(dataclasses.replace(ann, trajectories=(*ann.trajectories, path),
+                                       labels=np.append(ann.labels, BAD if d.bad else GOOD),
+                                       reasons=(*ann.reasons, d.reasons)))  # fmt: skip
+        added += 1
+    return added
 
 
 def _rejected(ann, reason_weights: Mapping[str, float] | None, reason_levels: Mapping[str, int] | None):
@@ -303,9 +343,13 @@ def run_active_learning(
     current = phase1.model
     for i in range(a.rounds):
         reward = predict_reward(current, demos.features, encoder=encoder)
-        dev = rollout_deviation(reward, demos, cfg.irl)
+        paths, _ = planned_paths(reward, demos, cfg.irl)
+        dev = path_deviation(paths, demos)
         idx = select_for_annotation(dev, a.select_hausdorff_m, a.max_selected)
         n_new = annotate_windows(demos, idx, cfg, store, rng, world_of=world_of)
+        if a.policy_candidates:
+            n_pol = annotate_policy_paths(demos, idx, paths, cfg, store, world_of=world_of)
+            logger.info("round %d: the policy's own path added to %d annotations", i, n_pol)
         irl3 = dataclasses.replace(cfg.irl, alpha=a.phase3_alpha, epochs=a.phase3_epochs)
         cf = counterfactual_inputs(demos, store, cfg, irl=irl3)
         logger.info("round %d: %d selected (%d new), %d windows with bad counterfactuals", i, len(idx), n_new,

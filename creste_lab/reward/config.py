@@ -297,6 +297,9 @@ class ActiveConfig:
     """At most this many samples annotated per round (farthest first)."""
     phase3_alpha: float = 0.5
     """α of Phase III (reference CF config)."""
+    policy_candidates: bool = False
+    """Phase II also gives the operator the current policy's own planned path of each selected window
+    (:func:`~creste_lab.reward.active.annotate_policy_paths`), besides the perturbations of the expert's."""
     phase1_epochs: int = 25
     """Paper: 25 epochs warm start."""
     phase3_epochs: int = 50

@@ -44,6 +44,7 @@ __all__ = [
     "planned_paths",
     "path_score",
     "path_mean_cost",
+    "path_deviation",
     "rollout_deviation",
     "evaluate_reward",
     "oracle_reward",
@@ -203,10 +204,14 @@ def _between_pairs(true: Sequence[float], learned: Sequence[float]) -> tuple[int
     return pairs, correct
 
 
+def path_deviation(paths: list[np.ndarray], demos: DemoSet) -> np.ndarray:
+    """(N,) Hausdorff distance (m) between each of ``paths`` (ego frame) and its window's expert path."""
+    return np.asarray([hausdorff_m(p, w.path_ego, resolution_m=0.05) for p, w in zip(paths, demos.windows, strict=True)])
+
+
 def rollout_deviation(reward: Tensor, demos: DemoSet, cfg: IrlConfig) -> np.ndarray:
     """(N,) Hausdorff distance (m) between each planned path and its expert (Phase II selection)."""
-    paths, _ = planned_paths(reward, demos, cfg)
-    return np.asarray([hausdorff_m(p, w.path_ego, resolution_m=0.05) for p, w in zip(paths, demos.windows)])
+    return path_deviation(planned_paths(reward, demos, cfg)[0], demos)
 
 
 def oracle_reward(demos: DemoSet, *, lethal_reward: float = -20.0) -> Tensor:

@@ -10,7 +10,13 @@ import pytest
 import torch
 from torch import nn
 
-from creste_lab.reward.active import counterfactual_visits, run_active_learning, select_for_annotation
+from creste_lab.reward.active import (
+    annotate_policy_paths,
+    annotate_windows,
+    counterfactual_visits,
+    run_active_learning,
+    select_for_annotation,
+)
 from creste_lab.reward.annotations import BAD, GOOD, Annotation, AnnotationStore
 from creste_lab.reward.config import REWARD_PRESETS, IrlConfig, MsfcnConfig, RewardConfig, get_reward_preset
 from creste_lab.reward.evaluate import evaluate_reward, oracle_reward, path_score
@@ -195,6 +201,43 @@ class TestActive:
         assert res.rounds[0].deviation_m.shape == (len(street_demos),)
         assert (tmp_path / "phase1" / "reward.safetensors").is_file() and (tmp_path / "round0" / "reward.json").is_file()
         assert res.final is res.rounds[0].train and res.final.model is not res.phase1.model
+
+    def test_the_policys_own_path_is_labelled_and_appended(self, street_demos, street_crop, tmp_path) -> None:
+        cfg = get_reward_preset("lab", quick=True)
+        store = AnnotationStore(tmp_path / "store")
+        rng = np.random.default_rng(0)
+        annotate_windows(street_demos, np.array([0, 1, 2]), cfg, store, rng, world_of=lambda a: street_crop)
+        w = street_demos.windows
+        e = [win.path_ego for win in w]
+        human = Annotation(w[4].sequence, w[4].frame, (e[4], e[4] + [0.0, -1.5]), np.array([GOOD, BAD]), annotator="human")
+        store.save(human)
+        before = {k: store.load(w[k].sequence, w[k].frame) for k in (0, 1, 2, 4)}
+        # window 0: 1.5 m to the left is the road; 1: the expert's own path; 2: 0.2 m right, still the sidewalk;
+        # 3: not annotated; 4: a person's labels
+        paths = [e[0] + [0.0, 1.5], e[1], e[2] + [0.0, -0.2], e[3] + [0.0, 1.5], e[4] + [0.0, 1.5], e[5]]
+        idx = np.arange(6)
+        assert annotate_policy_paths(street_demos, idx, paths, cfg, store, world_of=lambda a: street_crop) == 2
+        a0, a2 = store.load(w[0].sequence, w[0].frame), store.load(w[2].sequence, w[2].frame)
+        assert len(a0.trajectories) == len(before[0].trajectories) + 1 and np.array_equal(a0.trajectories[-1], paths[0])
+        assert a0.labels[-1] == BAD and "road" in a0.reasons[-1]
+        assert a2.labels[-1] == GOOD and a2.reasons[-1] == ()
+        assert np.array_equal(a0.labels[:-1], before[0].labels)  # the earlier labels are kept
+        for k in (1, 4):
+            assert len(store.load(w[k].sequence, w[k].frame).trajectories) == len(before[k].trajectories)
+        assert (w[3].sequence, w[3].frame) not in store
+        assert annotate_policy_paths(street_demos, idx, paths, cfg, store, world_of=lambda a: street_crop) == 0  # once
+
+    def test_phase_two_with_policy_candidates(self, street_demos, street_crop, tmp_path) -> None:
+        base = get_reward_preset("lab", quick=True)
+        active = dataclasses.replace(base.active, rounds=1, phase1_epochs=1, phase3_epochs=1, select_hausdorff_m=-1.0,
+                                     max_selected=3, policy_candidates=True)  # fmt: skip
+        cfg = dataclasses.replace(base, msfcn=TINY, irl=dataclasses.replace(FAST, epochs=1), active=active)
+        store = AnnotationStore(tmp_path / "store")
+        res = run_active_learning(street_demos, cfg, store, generator=torch.Generator().manual_seed(0),
+                                  rng=np.random.default_rng(0), world_of=lambda a: street_crop)  # fmt: skip
+        k = cfg.counterfactuals.num
+        sizes = [len(store.load(*key).trajectories) for key in res.rounds[0].selected]
+        assert len(sizes) == 3 and all(n in (k + 1, k + 2) for n in sizes) and max(sizes) == k + 2
 
     def test_warm_phase_three_starts_from_phase_one_and_leaves_it_alone(self, street_demos, street_crop, tmp_path) -> None:
         base = get_reward_preset("lab", quick=True)
