@@ -55,7 +55,7 @@ def demo(out: Path = Path("creste_lab_outputs/demo"), data: Path | None = None, 
         stages: the stages to run, in order.
         quick: small settings (default: follow CRESTE_LAB_FAST).
     """
-    from creste_lab.demo import run_demo
+    from creste_lab.demo import mission_reading, run_demo
 
     res = run_demo(out, data_root=data, frame=frame, stages=tuple(stages), quick=quick)
     for k, v in res.summary.items():
@@ -64,6 +64,9 @@ def demo(out: Path = Path("creste_lab_outputs/demo"), data: Path | None = None, 
         print(f"figure {name}: {p}")
     for name, p in res.files.items():
         print(f"file {name}: {p}")
+    reading = mission_reading(res.summary)
+    if reading:
+        print(reading)
 
 
 def view(

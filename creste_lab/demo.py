@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["DemoResult", "run_demo"]
+__all__ = ["DemoResult", "mission_reading", "run_demo"]
 
 log = logging.getLogger(__name__)
 
@@ -316,6 +316,19 @@ def _mission_stage(root: Path, seq: str, pipe, out: Path, length_m: float, figs:
     figs["mission"] = _save(fig, out / "mission.png")
 
 
+def mission_reading(summary: dict) -> str | None:
+    """One line comparing the two methods of the mission stage (``None`` without it)."""
+    try:
+        g, c = int(summary["mission.geometric.interventions"]), int(summary["mission.creste.interventions"])
+        route = float(summary["mission.route_m"])
+    except KeyError:
+        return None
+    verdict = "fewer than" if c < g else ("as many as" if c == g else "more than")
+    return (f"Reading: on the same {route:.0f} m route, with the same LiDAR obstacle check, CREStE (sensors through "
+            f"the encoder and the learned reward) needed {c} interventions, {verdict} geometric-only's {g}. One mission "
+            "is one draw: `creste-lab evaluate` runs the benchmark over many missions and seeds.")
+
+
 def _write_table(summary: dict, out: Path) -> dict[str, Path]:
     from creste_lab.data.atomic import atomic_save_json, atomic_write_text
 
@@ -325,6 +338,9 @@ def _write_table(summary: dict, out: Path) -> dict[str, Path]:
     for k, v in summary.items():
         stage, _, name = k.partition(".")
         lines.append(f"| {stage} | {name} | {'n/a' if v is None or (isinstance(v, float) and not np.isfinite(v)) else f'{v:.4g}'} |")
+    reading = mission_reading(summary)
+    if reading:
+        lines += ["", reading]
     md = atomic_write_text(out / "metrics.md", "\n".join(lines) + "\n")
     return {"metrics.json": j, "metrics.md": md}
 
