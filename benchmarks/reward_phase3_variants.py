@@ -41,10 +41,11 @@ from creste_lab.reward.active import (
     counterfactual_visits,
     select_for_annotation,
 )
-from creste_lab.reward.annotations import AnnotationStore
+from creste_lab.reward.annotations import BAD, AnnotationStore
+from creste_lab.reward.annotator import SimulatedAnnotator
 from creste_lab.reward.bev_inputs import STATIC_CLASSES
-from creste_lab.reward.config import get_reward_preset, reward_grid
-from creste_lab.reward.demos import build_demo_set
+from creste_lab.reward.config import AnnotatorConfig, get_reward_preset, reward_grid
+from creste_lab.reward.demos import build_demo_set, cached_world, ego_to_world
 from creste_lab.reward.evaluate import path_deviation, planned_paths
 from creste_lab.reward.train import load_checkpoint, predict_reward, train_reward_model
 from creste_lab.sim.areas import area_names
@@ -59,6 +60,28 @@ def _rho_s_shares(visits: torch.Tensor, has: torch.Tensor, features: torch.Tenso
     cls = features[idx, : len(STATIC_CLASSES)].argmax(1)
     per = {c.name: float((v * m * (cls == k)).sum() / inside) for k, c in enumerate(STATIC_CLASSES)}
     return {"in_fov": float(inside / v.sum()), "by_class": {k: round(x, 3) for k, x in per.items() if x > 0.005}}
+
+
+def _mark_offpath(train, store: AnnotationStore, run_m: float) -> int:
+    """Add ``"offpath"`` to the reasons of the store's rejections that the operator's grass rule flags."""
+    judges: dict[str, SimulatedAnnotator] = {}
+    marked = 0
+    for k in range(len(train)):
+        w = train.windows[k]
+        if (w.sequence, w.frame) not in store:
+            continue
+        ann = store.load(w.sequence, w.frame)
+        op = judges.setdefault(w.area, SimulatedAnnotator(cached_world(w.area), AnnotatorConfig(offpath_run_m=run_m)))
+        expert = ego_to_world(ann.pose_xyyaw, ann.expert)
+        reasons = list(ann.reasons)
+        for j in range(1, len(reasons)):
+            if ann.labels[j] == BAD and "offpath" not in reasons[j]:
+                if "offpath" in op.judge(ego_to_world(ann.pose_xyyaw, ann.trajectories[j]), expert).reasons:
+                    reasons[j] = (*reasons[j], "offpath")
+                    marked += 1
+        if reasons != list(ann.reasons):
+            store.save(dataclasses.replace(ann, reasons=tuple(reasons)))
+    return marked
 
 
 def main() -> None:
@@ -87,6 +110,10 @@ def main() -> None:
     ap.add_argument("--policy-candidates", action="store_true",
                     help="add the seed's Phase I planned path to each labelled window (ActiveConfig.policy_candidates); "
                          "needs --select and a --store (copy the plain selection's store there first to keep its labels)")
+    ap.add_argument("--offpath-run", type=float, default=None,
+                    help="AnnotatorConfig.offpath_run_m: add 'offpath' to the reasons of the stored rejections that stay "
+                         "longer than this on grass or dirt beside paving (labels unchanged); needs a --store (copy "
+                         "the plain selection's store there first)")
     ap.add_argument("--warm", action="store_true", help="start Phase III from the seed's Phase I network (default: from scratch)")
     ap.add_argument("--epochs", type=int, default=4, help="Phase III epochs")
     ap.add_argument("--save", type=Path, default=None, help="write the Phase III checkpoint here")
@@ -119,6 +146,10 @@ def main() -> None:
             print(f"the Phase I planned path added to {n} annotations", flush=True)
     elif args.policy_candidates:
         ap.error("--policy-candidates needs --select")
+    if args.offpath_run is not None:
+        if args.select is None:
+            ap.error("--offpath-run rewrites the --select store: give --select and --store")
+        print(f"'offpath' added to {_mark_offpath(train, store, args.offpath_run)} rejections", flush=True)
     if args.offset_per_m is not None:
         keys = set(store.keys())
         idx = np.array([k for k in range(len(train)) if train.key(k) in keys])

@@ -4,7 +4,9 @@ A candidate is **bad** (a counterfactual) when any of these holds (``DESIGN.md``
 
 - ``"road"`` — it touches road outside a crosswalk (:attr:`Terrain.ROAD`; crosswalks are their own class);
 - ``"lethal"`` — it touches a lethal cell (cost +inf: curbs, obstacles and their inflation) or leaves the raster;
-- ``"costly"`` — its integrated true cost exceeds ``cost_ratio`` × the expert's.
+- ``"costly"`` — its integrated true cost exceeds ``cost_ratio`` × the expert's;
+- ``"offpath"`` (only with ``offpath_run_m > 0``) — it stays longer than ``offpath_run_m`` on grass or dirt at a
+  stretch with paving within ``paved_near_m`` of the stretch's middle: what the closed-loop operator takes over for.
 
 Paths are checked on samples every ``sample_spacing_m`` along the polyline (the cost integral is
 exact, :func:`~creste_lab.sim.expert.path_true_cost`). The annotator drives headless runs; a person's
@@ -27,6 +29,10 @@ from creste_lab.sim.scene import Terrain
 
 __all__ = ["Decision", "SimulatedAnnotator"]
 
+_UNPAVED = (int(Terrain.GRASS), int(Terrain.DIRT))
+_PAVED = (int(Terrain.SIDEWALK), int(Terrain.FOOTWAY), int(Terrain.CROSSWALK), int(Terrain.RAMP))
+_DIRECTIONS = np.stack([np.cos(np.arange(16) * math.pi / 8), np.sin(np.arange(16) * math.pi / 8)], 1)
+
 
 @dataclass(frozen=True)
 class Decision:
@@ -35,7 +41,7 @@ class Decision:
     bad: bool
     """True when the path is a counterfactual."""
     reasons: tuple[str, ...]
-    """Subset of ``("road", "lethal", "costly")``."""
+    """Subset of ``("road", "lethal", "costly", "offpath")``."""
     cost: float
     """True cost of the path (inf when lethal or off the raster)."""
     expert_cost: float
@@ -79,7 +85,25 @@ class SimulatedAnnotator:
             reasons.append("lethal")
         if math.isfinite(cost) and math.isfinite(expert_cost) and cost > self.config.cost_ratio * expert_cost:
             reasons.append("costly")
+        if self.config.offpath_run_m > 0 and self._offpath(pts, terrain):
+            reasons.append("offpath")
         return Decision(bool(reasons), tuple(reasons), cost, expert_cost)
+
+    def _offpath(self, pts: np.ndarray, terrain: np.ndarray) -> bool:
+        """The longest stretch of samples on grass or dirt is longer than ``offpath_run_m`` and has paving nearby."""
+        c = self.config
+        off = np.isin(terrain, _UNPAVED).astype(np.int8)
+        if not off.any():
+            return False
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], off, [0]])))
+        starts, ends = edges[0::2], edges[1::2]  # runs [start, end)
+        k = int(np.argmax(ends - starts))
+        if (ends[k] - starts[k]) * c.sample_spacing_m <= c.offpath_run_m:
+            return False
+        mid = pts[(starts[k] + ends[k] - 1) // 2]
+        radii = np.arange(1, math.ceil(c.paved_near_m) + 1, dtype=np.float64).clip(max=c.paved_near_m)
+        ring = np.concatenate([r * _DIRECTIONS for r in radii]) + mid
+        return bool(np.isin(self.world.sample("terrain", ring, fill=int(Terrain.UNKNOWN)), _PAVED).any())
 
     def annotate(self, sequence: str, frame: int, pose_xyyaw: np.ndarray, cands: CandidateSet) -> Annotation:
         """Label a candidate set given in the ego frame of ``pose_xyyaw``; the expert is kept GOOD.

@@ -283,6 +283,13 @@ class AnnotatorConfig:
     """A candidate is bad when its true cost exceeds this × the expert's."""
     sample_spacing_m: float = 0.05
     """Spacing at which a candidate is checked against the raster."""
+    offpath_run_m: float = 0.0
+    """A candidate that stays longer than this on grass or dirt at a stretch, with paving within
+    ``paved_near_m`` of the stretch's middle, is also rejected as ``"offpath"``: the closed-loop operator's
+    grass rule (it takes over after 5 s on grass beside paving, 5 m at the 1 m/s cruise speed), so the labels
+    say what the operator would do. 0 = off (only ``"costly"`` prices a grass cut)."""
+    paved_near_m: float = 3.0
+    """Radius of the paving check of ``offpath_run_m``, metres."""
 
 
 @dataclass(frozen=True)
@@ -310,7 +317,7 @@ class ActiveConfig:
     reason_weights: tuple[tuple[str, float], ...] = ()
     """Weight of a rejected counterfactual per rejection reason, e.g. ``(("costly", 0.25),)``; empty = every
     rejected trajectory weighs 1, as the reference (:func:`~creste_lab.reward.active.counterfactual_visits`)."""
-    reason_levels: tuple[tuple[str, int], ...] = (("costly", 1), ("road", 2), ("lethal", 2))
+    reason_levels: tuple[tuple[str, int], ...] = (("costly", 1), ("offpath", 2), ("road", 2), ("lethal", 2))
     """Severity of a rejection per reason, for the ranking term's between-candidate pairs
     (``IrlConfig.cf_rank_between_weight``): a trajectory's level is the largest among its reasons
     (1 for a reason not listed or none)."""

@@ -47,6 +47,18 @@ def test_costly_detour_on_grass_is_bad(op) -> None:
     assert not d2.bad
 
 
+def test_a_long_stretch_on_grass_beside_paving_is_offpath(street_crop) -> None:
+    rule = SimulatedAnnotator(street_crop, AnnotatorConfig(cost_ratio=1.3, offpath_run_m=5.0))
+    long_cut = np.array([[1.0, 5.0], [1.0, 2.0], [9.0, 2.0], [9.0, 5.0]])  # 8 m on grass, the sidewalk 2 m away
+    assert rule.judge(long_cut, EXPERT).reasons == ("costly", "offpath")
+    short_cut = np.array([[1.0, 5.0], [3.0, 3.5], [5.0, 3.5], [7.0, 5.0], [9.0, 5.0]])  # 3.7 m on grass: costly only
+    assert rule.judge(short_cut, EXPERT).reasons == ("costly",)
+    # 8 m on grass 3.5 m from the sidewalk: no paving within 3 m of the stretch (a park path is allowed)
+    far = np.array([[1.0, 0.5], [9.0, 0.5]])
+    assert "offpath" not in rule.judge(far, far).reasons
+    assert SimulatedAnnotator(street_crop, AnnotatorConfig(cost_ratio=1.3)).judge(long_cut, EXPERT).reasons == ("costly",)
+
+
 def test_leaving_the_raster_is_lethal(op) -> None:
     assert op.judge(np.array([[1.0, 5.0], [1.0, -3.0]]), EXPERT).reasons == ("lethal",)
 
