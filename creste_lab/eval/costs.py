@@ -36,7 +36,7 @@ import numpy as np
 from scipy import ndimage
 
 from creste_lab.geometry import BevGrid
-from creste_lab.planning.navigator import CostMap, CostSource, resample_bev
+from creste_lab.planning.navigator import CostMap, CostSource
 from creste_lab.sim.agents import AgentSet, _arc
 from creste_lab.sim.cost import lethal_mask
 from creste_lab.sim.scene import AgentBox, Terrain, World
@@ -273,9 +273,7 @@ class OracleCost:
             return _sample_cost_map(self, frame, np.float32(1.0), True)
         flat, inside = self._sampler.indices(frame)
         cost = self._sampler.reduce_max(self._cost01, flat, inside, np.float32(1.0))
-        obs = self.obstacles(frame)
-        lethal = obs.lethal if obs.grid == self.grid else resample_bev(obs.lethal, obs.grid, self.grid, False)
-        return CostMap(cost, lethal.astype(bool), self.grid)
+        return CostMap(cost, self.obstacles(frame).lethal_on(self.grid), self.grid)
 
 
 @dataclass(eq=False)

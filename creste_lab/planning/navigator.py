@@ -127,6 +127,11 @@ class CostMap:
         if m.shape != self.grid.shape or m.dtype != np.bool_:
             raise ValueError(f"CostMap.lethal: expected bool {self.grid.shape}, got {m.dtype} {m.shape}")
 
+    def lethal_on(self, grid: BevGrid) -> np.ndarray:
+        """The lethal mask on ``grid``: this map's own when it is the same grid, else resampled (nearest cell;
+        cells outside this map are not lethal). Lets one source's obstacles serve another's cost."""
+        return self.lethal if grid == self.grid else resample_bev(self.lethal, self.grid, grid, False).astype(bool)
+
 
 @runtime_checkable
 class CostSource(Protocol):
@@ -324,11 +329,10 @@ class LearnedCost:
                                 calibration=getattr(self.model, "cost_calibration", None))  # fmt: skip
         cost = resample_bev(cost_r, rg, self.grid, 1.0).astype(np.float32)
         if self.obstacles is not None:
-            obs = self.obstacles(frame)
-            lethal = obs.lethal if obs.grid == self.grid else resample_bev(obs.lethal, obs.grid, self.grid, False)
+            lethal = self.obstacles(frame).lethal_on(self.grid)
         else:
             lethal = np.zeros(self.grid.shape, bool)
-        return CostMap(cost, lethal.astype(bool), self.grid)
+        return CostMap(cost, lethal, self.grid)
 
 
 # --------------------------------------------------------------------------------------------

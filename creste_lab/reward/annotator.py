@@ -24,13 +24,14 @@ from creste_lab.reward.annotations import BAD, GOOD, Annotation
 from creste_lab.reward.config import AnnotatorConfig
 from creste_lab.reward.counterfactuals import CandidateSet
 from creste_lab.reward.demos import ego_to_world
+from creste_lab.reward.evaluate import CLASS_GROUPS
 from creste_lab.sim.expert import path_true_cost, resample_polyline
 from creste_lab.sim.scene import Terrain
 
 __all__ = ["Decision", "SimulatedAnnotator"]
 
-_UNPAVED = (int(Terrain.GRASS), int(Terrain.DIRT))
-_PAVED = (int(Terrain.SIDEWALK), int(Terrain.FOOTWAY), int(Terrain.CROSSWALK), int(Terrain.RAMP))
+_UNPAVED = [int(c) for c in CLASS_GROUPS["grass"] + CLASS_GROUPS["dirt"]]
+_PAVED = [int(c) for c in CLASS_GROUPS["paved"]]
 _DIRECTIONS = np.stack([np.cos(np.arange(16) * math.pi / 8), np.sin(np.arange(16) * math.pi / 8)], 1)
 
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from creste_lab.planning.navigator import CostMap, resample_bev
+from creste_lab.planning.navigator import CostMap
 from creste_lab.runtime.pipeline import CrestePipeline
 from creste_lab.types import SensorFrame
 
@@ -113,7 +113,5 @@ class SensorLoopCost:
             out = warp_cost_map(self._last[0], self._last[1], pose)
         self._calls += 1
         if self.obstacles is not None:
-            obs = self.obstacles(frame)
-            lethal = obs.lethal if obs.grid == out.grid else resample_bev(obs.lethal, obs.grid, out.grid, False)
-            out = CostMap(out.cost, np.asarray(lethal, bool), out.grid)
+            out = CostMap(out.cost, self.obstacles(frame).lethal_on(out.grid), out.grid)
         return out

@@ -146,7 +146,6 @@ class TestRankingLoss:
         with pytest.raises(ValueError, match="cf_rank_between_push"):
             IrlConfig(cf_rank_between_push="x")
 
-
     def test_exclusive_push_lowers_only_the_worse_candidates_own_cells(self) -> None:
         # cells: 0 expert, 1 shared by both candidates (paving at the start), 2 grass cut only, 3 road only
         e = torch.tensor([[[1.0, 0.0, 0.0, 0.0]]])
@@ -172,6 +171,7 @@ class TestRankingLoss:
         assert float(g_both[1]) == pytest.approx(expert[1])  # Bradley–Terry: the shared cell cancels too ...
         assert float(g_both[2]) == pytest.approx(expert[2] - pair_grad)  # ... but the grass cut is raised
         assert float(g_worse[1]) == pytest.approx(expert[1] + pair_grad)  # "worse" lowers the shared paving
+
     def test_exceptions(self) -> None:
         e, s, w = _line()
         r = torch.zeros(1, 1, 4)
