@@ -219,7 +219,10 @@ def _reward_stage(root: Path, seq: str, encoder_dir: Path, reward_dirs: dict[str
     grid = demos.grid
     fig, axes = plt.subplots(1, len(rewards), figsize=(4.2 * len(rewards), 3.2))
     for ax, (name, r) in zip(np.atleast_1d(axes), rewards.items()):
-        ax.imshow(r[k].numpy(), cmap="viridis", extent=(-grid.y_max_m, -grid.y_min_m, grid.x_min_m, grid.x_max_m))
+        im = ax.imshow(r[k].numpy(), cmap="viridis", extent=(-grid.y_max_m, -grid.y_min_m, grid.x_min_m, grid.x_max_m))
+        fig.colorbar(im, ax=ax, fraction=0.046, pad=0.03, label="reward r(s), a.u. (higher = preferred)")
+        ax.set_xlabel("right of the robot (m)", fontsize=8)
+        ax.set_ylabel("ahead (m)", fontsize=8)
         w = demos.windows[k]
         ax.plot(-w.path_ego[:, 1], w.path_ego[:, 0], "m-", lw=2, label="expert")
         a = ann_list[k]
@@ -228,6 +231,7 @@ def _reward_stage(root: Path, seq: str, encoder_dir: Path, reward_dirs: dict[str
                 ax.plot(-bad[:, 1], bad[:, 0], "r--", lw=1, label="bad counterfactual" if j == 0 else None)
         ax.set_title(name, fontsize=9)
     np.atleast_1d(axes)[0].legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
     figs["reward"] = _save(fig, out / "reward.png")
 
 
