@@ -16,7 +16,12 @@ ground steps and columns, tracked agents), as the paper gives every method one a
 - ``creste_nocf`` / ``creste``: :class:`~creste_lab.planning.navigator.LearnedCost` around the reward
   models loaded from ``reward_checkpoint_nocf`` / ``reward_checkpoint`` by ``reward_loader``, with the
   shared check's lethal mask. Without a checkpoint, :func:`evaluate` uses the shipped lab rewards trained
-  on the ground-truth structured BEV (``--no-shipped-rewards``: their rows say "n/a").
+  on the ground-truth structured BEV (``--no-shipped-rewards``: their rows say "n/a");
+- ``creste_sensors`` (not in the default list): the whole deployed chain in the loop
+  (:class:`~creste_lab.runtime.closed_loop.SensorLoopCost`): the camera and LiDAR are rendered at the robot's
+  pose every ``SensorChain.period_ticks`` ticks and go through the exported encoder and runtime reward
+  (``runtime_encoder`` / ``runtime_reward``, default the shipped lab weights), with the shared check's lethal
+  mask. It costs ~2–3 min of CPU per 100 m mission (perception at 2 Hz), ~20× a ``creste`` run.
 
 Runs are independent (each builds its own cost source), so they are spread over ``workers``
 processes (one thread each; the results are identical to a serial run). Statistics: the rows pool
@@ -90,10 +95,12 @@ log = logging.getLogger(__name__)
 
 ALL_METHODS = ("geometric", "geometric_ideal", "oracle", "creste_nocf", "creste")
 """The comparison's methods, in table order."""
-EXTRA_METHODS = ("oracle_ideal",)
+EXTRA_METHODS = ("oracle_ideal", "creste_sensors")
 """Further methods that can be asked for."""
 LEARNED_METHODS = ("creste_nocf", "creste")
 """Methods that need a reward model."""
+SENSOR_METHODS = ("creste_sensors",)
+"""Methods that run the deployed chain (rendered sensors → encoder → reward) in the loop; need a :class:`SensorChain`."""
 
 METHOD_LABELS = {
     "geometric": "Geometric only (LiDAR)",
@@ -102,6 +109,7 @@ METHOD_LABELS = {
     "oracle_ideal": "Oracle (true cost, ideal obstacles)",
     "creste_nocf": "CREStE w/o counterfactuals",
     "creste": "CREStE",
+    "creste_sensors": "CREStE (encoder in the loop)",
 }
 
 LONG_MISSION_AREA = AreaSpec(
@@ -158,6 +166,29 @@ def _resolve(spec: str) -> Callable[[Path], RewardModel]:
     return fn
 
 
+@dataclass(frozen=True)
+class SensorChain:
+    """The deployed chain that ``creste_sensors`` puts in the loop (sent to the workers; built per run)."""
+
+    encoder_dir: Path
+    """An exported encoder folder (``creste-lab export``; the shipped ``lab_weights("encoder")``)."""
+    reward_dir: Path
+    """An exported runtime reward trained on that encoder's ``y_bev`` (``lab_weights("reward")``)."""
+    period_ticks: int = 5
+    """Perceive every this many control ticks (5 at 10 Hz = 2 Hz, as the demo)."""
+    precision: str = "auto"
+    """The runtime's precision (``RuntimeConfig.precision``: bf16 where the CPU has AMX, else fp32)."""
+
+    def source(self, world: World, grid: BevGrid, agents: AgentObstacles, sensor: SensorGeometryConfig) -> CostSource:
+        """A fresh :class:`~creste_lab.runtime.closed_loop.SensorLoopCost` with the shared LiDAR check's lethal mask."""
+        from creste_lab.runtime.closed_loop import SensorLoopCost
+        from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
+
+        pipe = CrestePipeline.from_exports(Path(self.encoder_dir), Path(self.reward_dir), RuntimeConfig(precision=self.precision))
+        return SensorLoopCost(pipe, world, agents.agent_set, period_ticks=self.period_ticks, seed=sensor.seed,
+                              obstacles=LidarGeometryCost(world, grid, agents, sensor))  # fmt: skip
+
+
 def make_cost_source(
     method: str,
     world: World,
@@ -192,6 +223,10 @@ def make_cost_source(
         make = getattr(reward_model, "make_features", None)  # optional: the model names its perception
         feats = make(world, agents) if callable(make) else TerrainBevFeatures(world, agents)
         return LearnedCost(reward_model, feats, grid, obstacles=LidarGeometryCost(world, grid, agents, sensor))
+    if method in SENSOR_METHODS:
+        if not isinstance(reward_model, SensorChain):
+            raise ValueError(f"make_cost_source: method {method!r} needs a SensorChain (exported encoder and reward)")
+        return reward_model.source(world, grid, agents, sensor)
     raise ValueError(
         f"make_cost_source: unknown method {method!r}; valid methods: {', '.join(ALL_METHODS + EXTRA_METHODS)}"
     )
@@ -484,6 +519,8 @@ def evaluate(
     reward_checkpoint_nocf: Path | None = None,
     reward_loader: str = "creste_lab.eval.learned:load_reward_model",
     shipped_rewards: bool = True,
+    runtime_encoder: Path | None = None,
+    runtime_reward: Path | None = None,
     figures: bool = True,
     replays: bool = True,
 ) -> EvaluationResult:
@@ -498,7 +535,8 @@ def evaluate(
     Args:
         out_dir: Folder for tables, figures, replays and summary.json.
         areas: Map areas (`creste-lab sim areas`); each one's split (train / heldout) labels its rows.
-        methods: Any of geometric, geometric_ideal, oracle, oracle_ideal, creste_nocf, creste.
+        methods: Any of geometric, geometric_ideal, oracle, oracle_ideal, creste_nocf, creste, creste_sensors
+            (the encoder in the loop; ~20× slower than creste).
         seed: Master seed (world and missions; seed ``seed + i`` draws run ``i``'s agents and noise).
         seeds: Seeds per mission (agents, GPS and heading noise, LiDAR noise).
         missions_per_area: Missions drawn per area.
@@ -519,6 +557,9 @@ def evaluate(
         shipped_rewards: Without a checkpoint (lab preset, default loader), drive the CREStE rows with
             the shipped rewards trained on the ground-truth structured BEV (`creste_lab/weights/lab/reward_gt`,
             `reward_gt_nocf`); off, those rows read "n/a".
+        runtime_encoder: Exported encoder folder of ``creste_sensors`` (default: the shipped lab encoder).
+        runtime_reward: Exported runtime reward folder of ``creste_sensors`` (default: the shipped lab reward,
+            trained on that encoder's features).
         figures: Write a map figure per mission.
         replays: Write a replay record per run.
 
@@ -528,7 +569,15 @@ def evaluate(
     Raises:
         ValueError: on an unknown area or method, bad counts, or a reward loader that cannot be imported.
     """
-    models: dict[str, RewardModel] = {}
+    models: dict[str, RewardModel | SensorChain] = {}
+    if "creste_sensors" in methods:
+        if (runtime_encoder is None or runtime_reward is None) and preset != "lab":
+            raise ValueError("evaluate: creste_sensors with a preset other than 'lab' needs runtime_encoder and runtime_reward")
+        from creste_lab.runtime.weights import lab_weights
+
+        models["creste_sensors"] = SensorChain(Path(runtime_encoder or lab_weights("encoder")),
+                                               Path(runtime_reward or lab_weights("reward")))  # fmt: skip
+        log.info("evaluate: encoder in the loop: %s, %s", *(models["creste_sensors"].encoder_dir, models["creste_sensors"].reward_dir))
     if shipped_rewards and preset == "lab" and reward_loader == "creste_lab.eval.learned:load_reward_model":
         from creste_lab.runtime.weights import lab_weights
 
@@ -602,7 +651,7 @@ def run_comparison(
         mission_config = MissionConfig(navigator=nav, operator=OperatorConfig(preemptive=preemptive_operator))
     setup = _Setup(seed, world_resolution_m, preset, mission_config, sensor or SensorGeometryConfig(preset=preset))
     models: dict[str, RewardModel | None] = {"creste": None, "creste_nocf": None, **(reward_models or {})}
-    run_methods = [m for m in methods if not (m in LEARNED_METHODS and models.get(m) is None)]
+    run_methods = [m for m in methods if not (m in LEARNED_METHODS + SENSOR_METHODS and models.get(m) is None)]
 
     scopes = [(_Scope(a.name, a, missions_per_area, tuple(mission_length_m)), seeds) for a in specs]
     if long_mission:

@@ -134,6 +134,8 @@ class AgentObstacles:
 
     def __init__(self, agents: AgentSet | None) -> None:
         """Wrap ``agents`` (``None``: a world without moving agents)."""
+        self.agent_set = agents
+        """The wrapped :class:`~creste_lab.sim.agents.AgentSet` (what a sensor renderer draws), or ``None``."""
         self.tracks = tuple(agents.tracks) if agents is not None else ()
         if self.tracks:
             lo = np.array([t.route_xy_m.min(0) - max(t.length_m, t.width_m) for t in self.tracks])

@@ -45,6 +45,30 @@ def test_every_method_shares_the_lidar_obstacle_check(street):
         make_cost_source("creste_nocf", street, grid, agents)
 
 
+def test_the_encoder_in_the_loop_shares_the_lidar_obstacle_check(street):
+    """``creste_sensors``: rendered sensors through the shipped exported chain, with the shared check's lethal mask."""
+    from creste_lab.eval.commands import SensorChain
+    from creste_lab.eval.costs import SimFrame
+    from creste_lab.runtime.closed_loop import SensorLoopCost
+    from creste_lab.runtime.weights import lab_weights
+
+    grid = get_preset("lab").bev.grid
+    agents = AgentObstacles(None)
+    chain = SensorChain(lab_weights("encoder"), lab_weights("reward"), period_ticks=3)
+    src = make_cost_source("creste_sensors", street, grid, agents, reward_model=chain)
+    assert isinstance(src, SensorLoopCost) and isinstance(src.obstacles, LidarGeometryCost)
+    assert src.period_ticks == 3
+    frames = [SimFrame(0.1 * k, 5.0 + 0.1 * k, 11.5, 0.0) for k in range(4)]   # along the sidewalk, east
+    maps = [src(f) for f in frames]
+    assert len(src.latency_ms) == 2  # ticks 0 and 3 perceive; 1 and 2 re-use the warped map
+    shared = LidarGeometryCost(street, grid, agents, SensorGeometryConfig())
+    for f, cm in zip(frames, maps):
+        assert cm.cost.shape == cm.lethal.shape and np.isfinite(cm.cost).all()
+        np.testing.assert_array_equal(cm.lethal, shared(f).lethal_on(cm.grid))
+    with pytest.raises(ValueError, match="SensorChain"):
+        make_cost_source("creste_sensors", street, grid, agents, reward_model=_PavingReward())
+
+
 @pytest.mark.slow
 def test_table_rows_reasons_figures_and_replays(tmp_path, monkeypatch):
     monkeypatch.setenv("CRESTE_LAB_FAST", "1")
