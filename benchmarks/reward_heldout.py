@@ -37,7 +37,7 @@ from creste_lab.reward.config import get_reward_preset, reward_grid
 from creste_lab.reward.demos import build_demo_set, cached_world
 from creste_lab.reward.evaluate import cost_ranking, evaluate_reward, oracle_reward
 from creste_lab.reward.msfcn import MultiScaleFCN
-from creste_lab.reward.train import load_checkpoint, predict_reward
+from creste_lab.reward.train import load_checkpoint, predict_reward, train_reward_model
 from creste_lab.sim.areas import area_names
 
 
@@ -87,6 +87,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--work", type=Path, default=Path.home() / ".cache" / "creste_lab" / "reward_heldout")
     ap.add_argument("--out", type=Path, default=Path("reward_heldout.json"))
+    ap.add_argument("--phase1-only", action="store_true",
+                    help="train and score Phase I only (writes --work/seed*/phase1 and an empty annotation store, the "
+                         "inputs of reward_phase3_variants.py --select); a seed whose phase1 exists is loaded, not retrained")
     ap.add_argument("--score-only", action="store_true",
                     help="score the checkpoints already under --work/seed*/{phase1,round0} without training")  # fmt: skip
     args = ap.parse_args()
@@ -132,6 +135,20 @@ def main() -> None:
         untrained = MultiScaleFCN(train.features.shape[1], cfg.msfcn).eval()
         results.setdefault("untrained", []).append(_score(predict_reward(untrained, held.features), held, cfg, anns))
         t = time.perf_counter()
+        if args.phase1_only:
+            if (work / "phase1").exists():
+                model = load_checkpoint(work / "phase1")
+            else:
+                irl1 = dataclasses.replace(cfg.irl, alpha=0.0, epochs=cfg.active.phase1_epochs)
+                model = train_reward_model(train, irl1, cfg.msfcn, generator=torch.Generator().manual_seed(seed),
+                                           out_dir=work / "phase1", progress=True).model  # fmt: skip
+            (work / "annotations").mkdir(parents=True, exist_ok=True)
+            s = _score(predict_reward(model, held.features), held, cfg, anns)
+            s.update(windows=len(train), minutes=(time.perf_counter() - t) / 60)
+            results.setdefault("phase1", []).append(s)
+            print(f"seed {seed}: {len(train)} windows; phase1 {s['within']:.3f} (within-frame ranking)", flush=True)
+            args.out.write_text(json.dumps(results, indent=1, default=float))
+            continue
         res = run_active_learning(train, cfg, AnnotationStore(work / "annotations"),
                                   generator=torch.Generator().manual_seed(seed), rng=np.random.default_rng(seed),
                                   out_dir=work, progress=True)  # fmt: skip

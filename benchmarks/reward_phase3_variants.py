@@ -114,6 +114,12 @@ def main() -> None:
                     help="AnnotatorConfig.offpath_run_m: add 'offpath' to the reasons of the stored rejections that stay "
                          "longer than this on grass or dirt beside paving (labels unchanged); needs a --store (copy "
                          "the plain selection's store there first)")
+    ap.add_argument("--reason-weights", default=None,
+                    help="ActiveConfig.reason_weights as reason=weight,... (e.g. costly=0.25,offpath=0.5; default: the "
+                         "preset's, then --costly)")
+    ap.add_argument("--reason-levels", default=None,
+                    help="ActiveConfig.reason_levels as reason=level,... (e.g. costly=1,offpath=2,road=3,lethal=3; "
+                         "default: the preset's)")
     ap.add_argument("--warm", action="store_true", help="start Phase III from the seed's Phase I network (default: from scratch)")
     ap.add_argument("--epochs", type=int, default=4, help="Phase III epochs")
     ap.add_argument("--save", type=Path, default=None, help="write the Phase III checkpoint here")
@@ -157,6 +163,11 @@ def main() -> None:
         store = AnnotationStore(args.store)
         annotate_windows(train, idx, dataclasses.replace(cfg, counterfactuals=cf), store, np.random.default_rng(args.seed))
     weights = dict(cfg.active.reason_weights)
+    if args.reason_weights is not None:
+        try:
+            weights = {k: float(v) for k, v in (item.split("=") for item in args.reason_weights.split(","))}
+        except ValueError:
+            ap.error(f"--reason-weights: expected reason=weight,..., got {args.reason_weights!r}")
     if args.costly is not None:
         weights["costly"] = args.costly
     visits, has = counterfactual_visits(train, store, reason_weights=weights, expert_margin_cells=args.expert_margin)
@@ -170,10 +181,18 @@ def main() -> None:
                "cf_rank_margin": args.rank_margin,
                "cf_rank_shift": None if args.rank_shift is None else bool(args.rank_shift)}  # fmt: skip
     irl3 = dataclasses.replace(irl3, **{k: v for k, v in ranking.items() if v is not None})
+    def levels_of(spec: str | None) -> dict[str, int]:
+        if spec is None:
+            return dict(cfg.active.reason_levels)
+        try:
+            return {k: int(v) for k, v in (item.split("=") for item in spec.split(","))}
+        except ValueError:
+            ap.error(f"--reason-levels: expected reason=level,..., got {spec!r}")
+
     paths = weights_k = levels = None
     if irl3.cf_rank_weight > 0:
         paths, weights_k, levels = counterfactual_paths(train, store, reason_weights=weights,
-                                                        reason_levels=dict(cfg.active.reason_levels))  # fmt: skip
+                                                        reason_levels=levels_of(args.reason_levels))  # fmt: skip
     if args.repeat > 1:
         idx = torch.cat([torch.arange(len(train))] + [torch.nonzero(has).flatten()] * (args.repeat - 1))
         train, visits = train.subset(idx.tolist()), visits[idx]
