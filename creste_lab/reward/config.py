@@ -391,6 +391,7 @@ REWARD_PRESETS: dict[str, RewardConfig] = {
         irl=IrlConfig(epochs=4, lr=2e-3, cf_rank_weight=1.0, cf_rank_between_weight=1.0, cf_rank_temperature=0.3),
         demos=DemoConfig(routes_per_area=25),
         counterfactuals=CounterfactualConfig(offset_mean_m=2.0, offset_std_m=1.0),
+        annotator=AnnotatorConfig(offpath_run_m=5.0),
         active=ActiveConfig(phase1_epochs=4, phase3_epochs=4, select_hausdorff_m=0.0, max_selected=400,
                             reason_weights=(("costly", 0.25),), phase3_alpha=0.0),
     ),
@@ -403,9 +404,13 @@ lethal mistakes, and the 400 windows whose plan strays farthest annotated per ro
 more than 1 m, which were 38–54 of ~820 and too few for Phase III to see the road in every run). Phase III
 learns from the labels through the per-trajectory ranking term (the expert above each rejected candidate, and
 a grass cut above a road crossing; ``cf_rank_weight = cf_rank_between_weight = 1``, τ = 0.3) instead of the
-paper's α·ρ_S (α = 0): on 3 seeds, held-out within-frame ranking 0.931 against 0.843 with α = 0.5; in closed loop
-level with Phase I, not better (measured in ``docs/reward.md`` §3.1 and §5). The ``paper`` preset keeps α = 0.5
-and no ranking term."""
+paper's α·ρ_S (α = 0): on 3 seeds, held-out within-frame ranking 0.931 against 0.843 with α = 0.5. The simulated
+operator also applies the closed-loop operator's grass rule (``offpath_run_m = 5``: a candidate that stays more than
+5 m on grass or dirt beside paving is rejected as ``"offpath"``, as severe as a road crossing), without which Phase
+III was only level with Phase I in closed loop (59 against 57 held-out interventions over 3 seeds); with it Phase III
+needs fewer than Phase I in two reruns of 3 seeds on two machines (44 against 57; 158 against 193 over 3 agent
+seeds: 0.83 [0.68, 1.01]×; ``docs/reward.md`` §3.1 and §5). The ``paper`` preset keeps α = 0.5, no ranking term and
+the cost-only operator."""
 
 
 def get_reward_preset(name: str, *, quick: bool | None = None) -> RewardConfig:
