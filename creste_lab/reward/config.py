@@ -287,7 +287,8 @@ class AnnotatorConfig:
     """A candidate that stays longer than this on grass or dirt at a stretch, with paving within
     ``paved_near_m`` of the stretch's middle, is also rejected as ``"offpath"``: the closed-loop operator's
     grass rule (it takes over after 5 s on grass beside paving, 5 m at the 1 m/s cruise speed), so the labels
-    say what the operator would do. 0 = off (only ``"costly"`` prices a grass cut)."""
+    say what the operator would do. 0 = off (only ``"costly"`` prices a grass cut; the default and the ``paper``
+    preset); the ``lab`` preset uses 5."""
     paved_near_m: float = 3.0
     """Radius of the paving check of ``offpath_run_m``, metres."""
 
