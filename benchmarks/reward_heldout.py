@@ -89,7 +89,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("reward_heldout.json"))
     ap.add_argument("--phase1-only", action="store_true",
                     help="train and score Phase I only (writes --work/seed*/phase1 and an empty annotation store, the "
-                         "inputs of reward_phase3_variants.py --select); a seed whose phase1 exists is loaded, not retrained")
+                         "inputs of reward_phase3_variants.py --select); a seed whose phase1 exists is loaded, not "
+                         "retrained")
     ap.add_argument("--score-only", action="store_true",
                     help="score the checkpoints already under --work/seed*/{phase1,round0} without training")  # fmt: skip
     args = ap.parse_args()

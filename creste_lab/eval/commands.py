@@ -100,7 +100,8 @@ EXTRA_METHODS = ("oracle_ideal", "creste_sensors")
 LEARNED_METHODS = ("creste_nocf", "creste")
 """Methods that need a reward model."""
 SENSOR_METHODS = ("creste_sensors",)
-"""Methods that run the deployed chain (rendered sensors → encoder → reward) in the loop; need a :class:`SensorChain`."""
+"""Methods that run the deployed chain (rendered sensors → encoder → reward) in the loop; they need a
+:class:`SensorChain`."""
 
 METHOD_LABELS = {
     "geometric": "Geometric only (LiDAR)",
@@ -184,7 +185,8 @@ class SensorChain:
         from creste_lab.runtime.closed_loop import SensorLoopCost
         from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
 
-        pipe = CrestePipeline.from_exports(Path(self.encoder_dir), Path(self.reward_dir), RuntimeConfig(precision=self.precision))
+        pipe = CrestePipeline.from_exports(Path(self.encoder_dir), Path(self.reward_dir),
+                                           RuntimeConfig(precision=self.precision))
         return SensorLoopCost(pipe, world, agents.agent_set, period_ticks=self.period_ticks, seed=sensor.seed,
                               obstacles=LidarGeometryCost(world, grid, agents, sensor))  # fmt: skip
 
@@ -572,12 +574,15 @@ def evaluate(
     models: dict[str, RewardModel | SensorChain] = {}
     if "creste_sensors" in methods:
         if (runtime_encoder is None or runtime_reward is None) and preset != "lab":
-            raise ValueError("evaluate: creste_sensors with a preset other than 'lab' needs runtime_encoder and runtime_reward")
+            raise ValueError(
+                "evaluate: creste_sensors with a preset other than 'lab' needs runtime_encoder and runtime_reward"
+            )
         from creste_lab.runtime.weights import lab_weights
 
         models["creste_sensors"] = SensorChain(Path(runtime_encoder or lab_weights("encoder")),
                                                Path(runtime_reward or lab_weights("reward")))  # fmt: skip
-        log.info("evaluate: encoder in the loop: %s, %s", *(models["creste_sensors"].encoder_dir, models["creste_sensors"].reward_dir))
+        chain = models["creste_sensors"]
+        log.info("evaluate: encoder in the loop: %s, %s", chain.encoder_dir, chain.reward_dir)
     if shipped_rewards and preset == "lab" and reward_loader == "creste_lab.eval.learned:load_reward_model":
         from creste_lab.runtime.weights import lab_weights
 
