@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from creste_lab.config import get_preset
-from creste_lab.reward.active import run_active_learning
+from creste_lab.reward.active import phase1_irl, run_active_learning
 from creste_lab.reward.annotations import AnnotationStore
 from creste_lab.reward.commands import _heldout_annotations
 from creste_lab.reward.config import get_reward_preset, reward_grid
@@ -140,9 +140,9 @@ def main() -> None:
             if (work / "phase1").exists():
                 model = load_checkpoint(work / "phase1")
             else:
-                irl1 = dataclasses.replace(cfg.irl, alpha=0.0, epochs=cfg.active.phase1_epochs)
-                model = train_reward_model(train, irl1, cfg.msfcn, generator=torch.Generator().manual_seed(seed),
-                                           out_dir=work / "phase1", progress=True).model  # fmt: skip
+                model = train_reward_model(train, phase1_irl(cfg), cfg.msfcn,
+                                           generator=torch.Generator().manual_seed(seed), out_dir=work / "phase1",
+                                           progress=True).model  # fmt: skip
             (work / "annotations").mkdir(parents=True, exist_ok=True)
             s = _score(predict_reward(model, held.features), held, cfg, anns)
             s.update(windows=len(train), minutes=(time.perf_counter() - t) / 60)

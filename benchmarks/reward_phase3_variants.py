@@ -84,6 +84,15 @@ def _mark_offpath(train, store: AnnotationStore, run_m: float) -> int:
     return marked
 
 
+def _reason_map(ap: argparse.ArgumentParser, flag: str, spec: str, cast) -> dict:
+    """``"costly=0.25,offpath=0.5"`` → ``{"costly": 0.25, "offpath": 0.5}`` (values through ``cast``); a malformed
+    list is a usage error naming ``flag``."""
+    try:
+        return {k: cast(v) for k, v in (item.split("=") for item in spec.split(","))}
+    except ValueError:
+        ap.error(f"{flag}: expected reason=value,..., got {spec!r}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, required=True, help="the reward_heldout.py seed whose windows and labels to use")
@@ -162,12 +171,8 @@ def main() -> None:
         cf = dataclasses.replace(cfg.counterfactuals, offset_per_m=args.offset_per_m)
         store = AnnotationStore(args.store)
         annotate_windows(train, idx, dataclasses.replace(cfg, counterfactuals=cf), store, np.random.default_rng(args.seed))
-    weights = dict(cfg.active.reason_weights)
-    if args.reason_weights is not None:
-        try:
-            weights = {k: float(v) for k, v in (item.split("=") for item in args.reason_weights.split(","))}
-        except ValueError:
-            ap.error(f"--reason-weights: expected reason=weight,..., got {args.reason_weights!r}")
+    weights = dict(cfg.active.reason_weights) if args.reason_weights is None else \
+        _reason_map(ap, "--reason-weights", args.reason_weights, float)
     if args.costly is not None:
         weights["costly"] = args.costly
     visits, has = counterfactual_visits(train, store, reason_weights=weights, expert_margin_cells=args.expert_margin)
@@ -181,18 +186,12 @@ def main() -> None:
                "cf_rank_margin": args.rank_margin,
                "cf_rank_shift": None if args.rank_shift is None else bool(args.rank_shift)}  # fmt: skip
     irl3 = dataclasses.replace(irl3, **{k: v for k, v in ranking.items() if v is not None})
-    def levels_of(spec: str | None) -> dict[str, int]:
-        if spec is None:
-            return dict(cfg.active.reason_levels)
-        try:
-            return {k: int(v) for k, v in (item.split("=") for item in spec.split(","))}
-        except ValueError:
-            ap.error(f"--reason-levels: expected reason=level,..., got {spec!r}")
-
+    reason_levels = dict(cfg.active.reason_levels) if args.reason_levels is None else \
+        _reason_map(ap, "--reason-levels", args.reason_levels, int)
     paths = weights_k = levels = None
     if irl3.cf_rank_weight > 0:
         paths, weights_k, levels = counterfactual_paths(train, store, reason_weights=weights,
-                                                        reason_levels=levels_of(args.reason_levels))  # fmt: skip
+                                                        reason_levels=reason_levels)  # fmt: skip
     if args.repeat > 1:
         idx = torch.cat([torch.arange(len(train))] + [torch.nonzero(has).flatten()] * (args.repeat - 1))
         train, visits = train.subset(idx.tolist()), visits[idx]

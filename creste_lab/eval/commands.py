@@ -21,7 +21,7 @@ ground steps and columns, tracked agents), as the paper gives every method one a
   (:class:`~creste_lab.runtime.closed_loop.SensorLoopCost`): the camera and LiDAR are rendered at the robot's
   pose every ``SensorChain.period_ticks`` ticks and go through the exported encoder and runtime reward
   (``runtime_encoder`` / ``runtime_reward``, default the shipped lab weights), with the shared check's lethal
-  mask. It costs ~2–3 min of CPU per 100 m mission (perception at 2 Hz), ~20× a ``creste`` run.
+  mask. It costs ~45 s of CPU per 60–120 m mission (perception at 2 Hz), ~9× a ``creste`` run.
 
 Runs are independent (each builds its own cost source), so they are spread over ``workers``
 processes (one thread each; the results are identical to a serial run). Statistics: the rows pool
@@ -178,7 +178,8 @@ class SensorChain:
     period_ticks: int = 5
     """Perceive every this many control ticks (5 at 10 Hz = 2 Hz, as the demo)."""
     precision: str = "auto"
-    """The runtime's precision (``RuntimeConfig.precision``: bf16 where the CPU has AMX, else fp32)."""
+    """The runtime's precision (``RuntimeConfig.precision``; ``"auto"`` times fp32 and bf16 on this CPU and keeps
+    the faster)."""
 
     def source(self, world: World, grid: BevGrid, agents: AgentObstacles, sensor: SensorGeometryConfig) -> CostSource:
         """A fresh :class:`~creste_lab.runtime.closed_loop.SensorLoopCost` with the shared LiDAR check's lethal mask."""
@@ -538,7 +539,7 @@ def evaluate(
         out_dir: Folder for tables, figures, replays and summary.json.
         areas: Map areas (`creste-lab sim areas`); each one's split (train / heldout) labels its rows.
         methods: Any of geometric, geometric_ideal, oracle, oracle_ideal, creste_nocf, creste, creste_sensors
-            (the encoder in the loop; ~20× slower than creste).
+            (the encoder in the loop; ~9× the CPU of creste).
         seed: Master seed (world and missions; seed ``seed + i`` draws run ``i``'s agents and noise).
         seeds: Seeds per mission (agents, GPS and heading noise, LiDAR noise).
         missions_per_area: Missions drawn per area.
@@ -579,9 +580,9 @@ def evaluate(
             )
         from creste_lab.runtime.weights import lab_weights
 
-        models["creste_sensors"] = SensorChain(Path(runtime_encoder or lab_weights("encoder")),
-                                               Path(runtime_reward or lab_weights("reward")))  # fmt: skip
-        chain = models["creste_sensors"]
+        chain = SensorChain(Path(runtime_encoder or lab_weights("encoder")),
+                            Path(runtime_reward or lab_weights("reward")))  # fmt: skip
+        models["creste_sensors"] = chain
         log.info("evaluate: encoder in the loop: %s, %s", chain.encoder_dir, chain.reward_dir)
     if shipped_rewards and preset == "lab" and reward_loader == "creste_lab.eval.learned:load_reward_model":
         from creste_lab.runtime.weights import lab_weights

@@ -44,6 +44,7 @@ __all__ = [
     "counterfactual_inputs",
     "counterfactual_paths",
     "counterfactual_visits",
+    "phase1_irl",
     "run_active_learning",
 ]
 
@@ -306,6 +307,12 @@ def counterfactual_inputs(demos: DemoSet, store: AnnotationStore, cfg: RewardCon
     return CounterfactualInputs(visits, has, paths, w, levels)
 
 
+def phase1_irl(cfg: RewardConfig) -> IrlConfig:
+    """Phase I's training settings: ``cfg.irl`` with α = 0 (MaxEnt on the demonstrations alone) for
+    ``cfg.active.phase1_epochs`` epochs."""
+    return dataclasses.replace(cfg.irl, alpha=0.0, epochs=cfg.active.phase1_epochs)
+
+
 def run_active_learning(
     demos: DemoSet,
     cfg: RewardConfig,
@@ -335,9 +342,8 @@ def run_active_learning(
         An :class:`ActiveResult`.
     """
     a = cfg.active
-    irl1 = dataclasses.replace(cfg.irl, alpha=0.0, epochs=a.phase1_epochs)
     sub = (lambda name: None if out_dir is None else Path(out_dir) / name)
-    phase1 = train_reward_model(demos, irl1, cfg.msfcn, generator=generator, encoder=encoder,
+    phase1 = train_reward_model(demos, phase1_irl(cfg), cfg.msfcn, generator=generator, encoder=encoder,
                                 out_dir=sub("phase1"), progress=progress)  # fmt: skip
     result = ActiveResult(phase1)
     current = phase1.model
