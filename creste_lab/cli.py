@@ -147,6 +147,7 @@ def sim_generate(
     num_pedestrians: int | None = None,
     num_cars: int | None = None,
     robot_clearance_m: float | None = None,
+    style_seed: int | None = None,
 ) -> None:
     """Render a sequence of the embedded world into OUT (CODa layout + ground truth + manifest).
 
@@ -161,11 +162,14 @@ def sim_generate(
         num_pedestrians: Moving pedestrians in the area (default: the preset's 30).
         num_cars: Moving cars in the area (default: the preset's 10).
         robot_clearance_m: Agents step aside to keep this distance (m) from the robot (default: they ignore it).
+        style_seed: Render under a random light, sky and palette of this seed (domain randomisation; default: the
+            area's own style).
     """
     from creste_lab.sim.generate import GenerateSpec, generate_sequence
 
     spec = GenerateSpec(preset=preset, area=area, seed=seed, num_frames=num_frames, sequence=sequence, image_format=image_format,
-                        num_pedestrians=num_pedestrians, num_cars=num_cars, robot_clearance_m=robot_clearance_m)  # fmt: skip
+                        num_pedestrians=num_pedestrians, num_cars=num_cars, robot_clearance_m=robot_clearance_m,
+                        style_seed=style_seed)  # fmt: skip
     print(f"manifest: {generate_sequence(spec, out).resolve()}")
 
 

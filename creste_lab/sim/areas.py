@@ -21,7 +21,7 @@ from types import MappingProxyType
 
 from creste_lab.sim.scene import AreaStyle
 
-__all__ = ["AreaSpec", "AREAS", "get_area", "area_names"]
+__all__ = ["AreaSpec", "AREAS", "get_area", "area_names", "randomised_style", "STYLE_RANGES"]
 
 
 @dataclass(frozen=True)
@@ -109,3 +109,33 @@ def get_area(name: str) -> AreaSpec:
         return AREAS[name]
     except KeyError:
         raise ValueError(f"unknown area {name!r}; valid areas: {', '.join(AREAS)}") from None
+
+
+STYLE_RANGES: Mapping[str, tuple[float, float]] = MappingProxyType({
+    "sun_azimuth_deg": (0.0, 360.0), "sun_elevation_deg": (8.0, 75.0), "ambient": (0.25, 0.85),
+    "brightness": (0.75, 1.15),
+})  # fmt: skip
+"""Uniform ranges of :func:`randomised_style` (daylight from a low evening sun to flat overcast)."""
+
+
+def randomised_style(seed: int) -> AreaStyle:
+    """A random appearance for domain randomisation of training sequences (``creste-lab sim generate --style-seed``).
+
+    Light (sun direction and height, ambient share, exposure) is uniform in :data:`STYLE_RANGES`; the sky is a
+    random mix of clear blue, overcast grey and a warm low-sun tone; the palette (per-class colour and texture
+    jitter) comes from seed ``10_000 + seed``, never one of the named areas' palette seeds. Only the appearance
+    changes: terrain, geometry and the operator's cost of an area are those of its default style.
+
+    Example:
+        >>> randomised_style(3) == randomised_style(3), randomised_style(3) == randomised_style(4)
+        (True, False)
+    """
+    import numpy as np
+
+    if seed < 0:
+        raise ValueError(f"randomised_style: seed must be >= 0, got {seed}")
+    rng = np.random.default_rng([int(seed), 0x57E1E])
+    draw = {k: float(rng.uniform(lo, hi)) for k, (lo, hi) in STYLE_RANGES.items()}
+    mix = rng.dirichlet([1.0, 1.0, 0.6])
+    sky = mix @ np.array([_TRAIN_SKY, (172, 176, 182), (236, 170, 120)], dtype=np.float64)
+    return AreaStyle(sky_rgb=tuple(int(round(v)) for v in sky), palette_seed=10_000 + int(seed), **draw)

@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import logging
 import tempfile
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +37,7 @@ from creste_lab.data.coda import CodaDataset, CodaWriter
 from creste_lab.data.npz import npz_bytes
 from creste_lab.geometry import intrinsics_from_fov, se3_inverse
 from creste_lab.sim.agents import AgentSet, keep_clear_of
-from creste_lab.sim.areas import get_area
+from creste_lab.sim.areas import AreaSpec, get_area, randomised_style
 from creste_lab.sim.expert import plan_expert_path, sample_route, smooth_path, time_parametrise
 from creste_lab.sim.gps import simulate_gps
 from creste_lab.sim.render import render_camera, render_lidar, rig_transforms, scene_window
@@ -58,7 +58,7 @@ _ROUTE, _AGENTS, _CAMERA, _LIDAR, _GPS = range(5)
 
 _AGENT_COUNTS = ("num_pedestrians", "num_cars")
 """The :class:`GenerateSpec` fields that override the preset's agent counts (``None`` = the preset's)."""
-_OPTIONAL = _AGENT_COUNTS + ("robot_clearance_m",)
+_OPTIONAL = _AGENT_COUNTS + ("robot_clearance_m", "style_seed")
 """The :class:`GenerateSpec` fields a manifest records only when set (older manifests read the same)."""
 
 
@@ -89,6 +89,9 @@ class GenerateSpec:
     robot_clearance_m: float | None = None
     """Agents step aside to keep this distance from the robot's centre (:func:`~creste_lab.sim.agents.keep_clear_of`);
     ``None`` = they ignore the robot and may walk through it, as before (the bundled sample's setting)."""
+    style_seed: int | None = None
+    """Render the area under :func:`~creste_lab.sim.areas.randomised_style` of this seed (light, sky, palette) instead
+    of its own style (domain randomisation of training data); ``None`` = the area's style."""
 
     def to_dict(self) -> dict:
         """The spec as recorded in ``manifest.json`` (optional fields only when set, so older manifests read the same)."""
@@ -101,6 +104,8 @@ class GenerateSpec:
                 raise ValueError(f"GenerateSpec.{name} must be >= 0 (or None for the preset's), got {v}")
         if self.robot_clearance_m is not None and not self.robot_clearance_m >= 0:
             raise ValueError(f"GenerateSpec.robot_clearance_m must be >= 0 (or None), got {self.robot_clearance_m}")
+        if self.style_seed is not None and self.style_seed < 0:
+            raise ValueError(f"GenerateSpec.style_seed must be >= 0 (or None), got {self.style_seed}")
         if self.num_frames < 1:
             raise ValueError(f"GenerateSpec.num_frames must be >= 1, got {self.num_frames}")
         if not 0 < self.route_min_m < self.route_max_m:
@@ -158,11 +163,19 @@ def _rng(seed: int, frame: int, stream: int) -> np.random.Generator:
     return np.random.default_rng([seed, frame, stream])
 
 
+def spec_area(spec: GenerateSpec) -> AreaSpec:
+    """The spec's area, under its randomised style when ``style_seed`` is set."""
+    area = get_area(spec.area)
+    if spec.style_seed is None:
+        return area
+    return replace(area, style=randomised_style(spec.style_seed))
+
+
 def plan_drive(spec: GenerateSpec, world: World | None = None) -> SimulatedDrive:
     """Build the world, sample a route, plan the expert path and time it (no rendering)."""
     cfg = get_preset(spec.preset)
     if world is None:
-        world = build_world(get_area(spec.area), resolution_m=cfg.sim.world_resolution_m, seed=spec.seed)
+        world = build_world(spec_area(spec), resolution_m=cfg.sim.world_resolution_m, seed=spec.seed)
     rng = _rng(spec.seed, 0, _ROUTE)
     need_m = spec.num_frames / cfg.sim.frame_rate_hz * cfg.sim.robot_speed_mps + 2.0
     lo = max(spec.route_min_m, need_m)

@@ -129,6 +129,8 @@ def test_bad_spec():
         GenerateSpec(num_frames=0)
     with pytest.raises(ValueError, match="image_format"):
         GenerateSpec(image_format="bmp")
+    with pytest.raises(ValueError, match="style_seed"):
+        GenerateSpec(style_seed=-2)
     with pytest.raises(ValueError, match="valid areas"):
         generate_sequence(GenerateSpec(area="atlantis", num_frames=1), "/nonexistent/never", progress=False)
 
@@ -236,3 +238,29 @@ def test_robot_clearance_keeps_agents_off_the_robot_and_is_recorded(tmp_path):
     assert nearest[None] < 0.5  # without the rule the crowd walks into the robot
     with pytest.raises(ValueError, match="robot_clearance_m"):
         GenerateSpec(robot_clearance_m=-0.5)
+
+
+def test_randomised_style_changes_the_look_only_and_is_recorded(tmp_path):
+    from creste_lab.sim.areas import STYLE_RANGES, get_area, randomised_style
+    from creste_lab.sim.generate import spec_area
+
+    styles = [randomised_style(k) for k in range(20)]
+    assert styles[3] == randomised_style(3) and len(set(styles)) == 20
+    for st in styles:
+        for name, (lo, hi) in STYLE_RANGES.items():
+            assert lo <= getattr(st, name) <= hi
+        assert st.palette_seed >= 10_000 and all(0 <= v <= 255 for v in st.sky_rgb)
+    assert spec_area(GenerateSpec()) == get_area("kamppi")
+    area = spec_area(GenerateSpec(style_seed=5))
+    assert area.style == randomised_style(5) and area.name == "kamppi"
+    assert "style_seed" not in GenerateSpec().to_dict()  # manifests without it read as before
+    plain = generate_sequence(GenerateSpec(num_frames=1), tmp_path / "a", progress=False)
+    styled = generate_sequence(GenerateSpec(num_frames=1, style_seed=5), tmp_path / "b", progress=False)
+    assert GenerateSpec(**json.loads(styled.read_text())["spec"]) == GenerateSpec(num_frames=1, style_seed=5)
+    ga, gb = load_ground_truth(tmp_path / "a", "0"), load_ground_truth(tmp_path / "b", "0")
+    np.testing.assert_array_equal(ga.world.terrain, gb.world.terrain)  # same ground, same operator cost
+    np.testing.assert_array_equal(ga.world.cost, gb.world.cost)
+    ia = CodaDataset(tmp_path / "a").frame("0", 0).image_rgb.astype(np.int16)
+    ib = CodaDataset(tmp_path / "b").frame("0", 0).image_rgb.astype(np.int16)
+    assert np.abs(ia - ib).mean() > 5.0  # another light and palette
+    assert json.loads(plain.read_text())["files"] != json.loads(styled.read_text())["files"]

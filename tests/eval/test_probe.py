@@ -1,0 +1,122 @@
+"""The linear-probe protocol: the fit, the cell collection, the report, the teacher's LiDAR lift."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from creste_lab.eval.probe import (
+    PROBE_TASKS,
+    ProbeCells,
+    fit_linear_probe,
+    pooled,
+    probe_cells,
+    probe_report,
+    range_features,
+    subset,
+    teacher_bev,
+)
+from creste_lab.geometry import BevGrid
+from creste_lab.reward.evaluate import CLASS_GROUPS, pairwise_auc
+from creste_lab.sim.scene import Terrain
+
+PAVED, GRASS, ROAD = (list(CLASS_GROUPS).index(g) for g in ("paved", "grass", "road"))
+
+
+def _cells(n: int, sep: float, seed: int) -> ProbeCells:
+    """Cells whose feature 0 moves with the class (paved 0, grass +sep, road -sep) plus two noise channels."""
+    rng = np.random.default_rng(seed)
+    g = rng.choice([PAVED, GRASS, ROAD], size=n)
+    f0 = np.where(g == GRASS, sep, np.where(g == ROAD, -sep, 0.0))
+    x = np.c_[f0 + rng.standard_normal(n), rng.standard_normal((n, 2))].astype(np.float32)
+    return ProbeCells(x, g.astype(np.int64), rng.uniform(0, 12, (n, 2)).astype(np.float32))
+
+
+def test_probe_finds_the_informative_channel_and_scores_like_the_bayes_rule():
+    tr, te = _cells(4000, 2.0, 0), _cells(4000, 2.0, 1)
+    rep = probe_report(tr, {"test": te})
+    # the Bayes-optimal score for paved vs road is -x0; its AUC on the test cells
+    k = np.isin(te.group, [PAVED, ROAD])
+    bayes = pairwise_auc(-(-te.features[k, 0])[te.group[k] == PAVED], (-te.features[k, 0])[te.group[k] == ROAD])
+    assert rep["paved vs road"]["test"] == pytest.approx(bayes, abs=0.01) and bayes > 0.9
+    assert rep["paved vs grass/dirt"]["test"] > 0.9
+    assert rep["paved vs road"]["cells test"] == k.sum()
+    assert "grass vs dirt" not in rep  # no dirt cells to fit it on
+
+
+def test_probe_on_noise_is_at_chance_and_position_only_sees_position():
+    tr, te = _cells(3000, 0.0, 2), _cells(3000, 0.0, 3)
+    rep = probe_report(tr, {"test": te})
+    assert abs(rep["paved vs road"]["test"] - 0.5) < 0.05
+    pos = range_features(tr)
+    assert pos.features.shape == (len(tr.group), 3)
+    np.testing.assert_allclose(pos.features[:, 2], np.hypot(*tr.xy_m.T), rtol=1e-6)
+
+
+def test_fit_is_balanced_and_rejects_one_class():
+    rng = np.random.default_rng(0)
+    y = rng.random(2000) < 0.05  # rare positives
+    x = (y + 0.8 * rng.standard_normal(2000))[:, None]
+    p = fit_linear_probe(x, y)
+    # balanced: the decision threshold sits half-way between the class means (0 and 1), not near the positives
+    threshold = p.mean[0] - p.bias * p.std[0] / p.weight[0]
+    assert threshold == pytest.approx(0.5, abs=0.15)
+    with pytest.raises(ValueError, match="both classes"):
+        fit_linear_probe(x, np.zeros(2000, bool))
+    with pytest.raises(ValueError, match=r"\(N, C\)"):
+        fit_linear_probe(x[:, 0], y)
+
+
+def test_probe_cells_keeps_fov_cells_in_order():
+    f = np.arange(2 * 3 * 2 * 2, dtype=np.float32).reshape(2, 3, 2, 2)
+    terr = np.array([[[Terrain.SIDEWALK, Terrain.ROAD], [Terrain.GRASS, Terrain.UNKNOWN]]] * 2, np.uint8)
+    fov = np.array([[True, False], [True, True]])
+    xy = np.arange(8, dtype=np.float64).reshape(2, 2, 2)
+    c = probe_cells(f, terr, fov, xy)
+    assert c.features.shape == (6, 3)
+    np.testing.assert_array_equal(c.features[0], f[0, :, 0, 0])
+    np.testing.assert_array_equal(c.features[5], f[1, :, 1, 1])
+    assert c.group.tolist() == [PAVED, GRASS, -1] * 2
+    np.testing.assert_array_equal(c.xy_m[3], xy[0, 0])
+    both = pooled([c, subset(c, c.group >= 0)])
+    assert len(both.group) == 10
+    with pytest.raises(ValueError, match="do not fit"):
+        probe_cells(f, terr[:1], fov, xy)
+
+
+class _ConstTeacher:
+    """Stands in for the ViT: every patch of an 4×5 grid carries (row, col)."""
+
+    def features(self, image_rgb, stride=14):
+        from creste_lab.labels.teacher import TeacherFeatures
+
+        r, c = np.meshgrid(np.arange(4), np.arange(5), indexing="ij")
+        return TeacherFeatures(np.stack([r, c], -1).astype(np.float32), (56, 70))
+
+
+def test_teacher_bev_puts_each_return_in_its_cell_with_its_patch():
+    from creste_lab.data.coda import CodaDataset
+    from creste_lab.data.samples import SAMPLE_SEQUENCE, sample_root
+    from creste_lab.geometry import project_lidar_to_image
+
+    frame = CodaDataset(sample_root()).frame(SAMPLE_SEQUENCE, 0)
+    grid = BevGrid(rows=64, cols=128, resolution_m=0.2, x_max_m=12.8, y_max_m=12.8)
+    m = teacher_bev(frame, _ConstTeacher(), grid)
+    assert m.shape == (2, 64, 128)
+    cal = frame.calib
+    proj = project_lidar_to_image(frame.points_lidar, cal.K, cal.T_rect_lidar, cal.height_px, cal.width_px)
+    rc, inside = grid.world_to_index(frame.points_lidar[proj.kept, :2].astype(np.float64))
+    cells = {tuple(v) for v in rc[inside]}
+    assert len(cells) > 50
+    observed = np.zeros((64, 128), bool)
+    observed[tuple(np.array(sorted(cells)).T)] = True
+    # returns high in the image (far) come from upper patch rows: the mean patch row falls with the range
+    near, far = observed & (grid.cell_centres()[..., 0] < 4), observed & (grid.cell_centres()[..., 0] > 8)
+    assert m[0][near].mean() > m[0][far].mean()
+    assert np.all(m[:, ~observed] == 0)
+    assert np.all((m[0][observed] >= 0) & (m[0][observed] <= 3)) and np.all(m[1][observed] <= 4)
+
+
+def test_tasks_name_known_groups():
+    for neg, pos in PROBE_TASKS.values():
+        assert set(neg) | set(pos) <= set(CLASS_GROUPS) and not set(neg) & set(pos)
