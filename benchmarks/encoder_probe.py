@@ -112,11 +112,43 @@ def _teacher_cells(a, held: dict, cache: Path) -> tuple[list[ProbeCells], dict[s
     return [cells(p) for p in a.train], {k: cells(p) for k, p in held.items()}
 
 
+def _semantic_cells(run: Path, a, held: dict, cache: Path) -> tuple[list[ProbeCells], dict[str, ProbeCells]]:
+    """Cells of a run's semantic head lifted into BEV (cached by its newest checkpoint's digest)."""
+    from creste_lab.encoder.commands import load_run
+    from creste_lab.encoder.train import latest_checkpoint
+    from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
+
+    ck = latest_checkpoint(run)
+    if ck is None:
+        raise SystemExit(f"--semantic: {run} has no checkpoint")
+    digest = hashlib.sha256(Path(str(ck).replace(".json", ".model.safetensors")).read_bytes()).hexdigest()
+    state: dict = {}
+
+    def cells(pair):
+        key = f"semantic|{digest}|{Path(pair[0]).resolve()}|{pair[1]}|{a.every}"
+        tag = hashlib.sha256(key.encode()).hexdigest()[:16]
+        f = cache / f"{tag}.npz"
+        if f.exists():
+            z = np.load(f)
+            return ProbeCells(z["features"], z["group"], z["xy_m"])
+        if not state:
+            state["model"] = load_run(run)
+            state["pipe"] = CrestePipeline.from_exports(run / "export", None, RuntimeConfig(precision="fp32"))
+        c = sequence_probe_cells(state["pipe"], pair[0], pair[1], every=a.every, progress=True,
+                                 semantic_model=state["model"])  # fmt: skip
+        np.savez(f, features=c.features, group=c.group, xy_m=c.xy_m)
+        return c
+
+    return [cells(p) for p in a.train], {k: cells(p) for k, p in held.items()}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--encoder", nargs="+", required=True, help="NAME=EXPORT_DIR (encoder exports)")
     ap.add_argument("--train", nargs="+", required=True, type=_pair, help="ROOT:SEQUENCE of the training areas")
     ap.add_argument("--heldout", nargs="+", required=True, help="NAME=ROOT:SEQUENCE of held-out areas")
+    ap.add_argument("--semantic", nargs="*", default=[], help="NAME=RUN_DIR (a train-encoder run with export/): "
+                    "also probe the run's semantic head lifted into BEV (eval.probe.student_semantic_bev)")
     ap.add_argument("--every", type=int, default=2, help="use every n-th frame")
     ap.add_argument("--no-untrained", action="store_true", help="skip the untrained network")
     ap.add_argument("--teacher", action="store_true", help="also probe the teacher's features lifted by the LiDAR")
@@ -152,6 +184,9 @@ def main() -> None:
     first = next(iter(sets))
     sets["position only"] = ([range_features(c) for c in sets[first][0]],
                              {k: range_features(v) for k, v in sets[first][1].items()})  # fmt: skip
+    for spec in a.semantic:
+        name, _, run = spec.partition("=")
+        sets[f"{name} semantic head"] = _semantic_cells(Path(run), a, held, cache)
     if a.teacher:
         sets["teacher (LiDAR lift)"] = _teacher_cells(a, held, cache)
     views = {"all FOV cells": None}

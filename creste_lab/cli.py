@@ -113,6 +113,7 @@ def labels(
     sequences: tuple[str, ...] = (),
     limit: int | None = None,
     teacher_checkpoint: Path | None = None,
+    teacher_scale: float | None = None,
 ) -> None:
     """Generate the label set of every keyframe (dense depth, DINOv2 PCA targets, instances, elevation); resumable.
 
@@ -125,6 +126,7 @@ def labels(
         sequences: Only these sequences (default: all).
         limit: At most this many keyframes (quick runs).
         teacher_checkpoint: A DINOv2 .pth to use instead of the bundled ViT-S/14.
+        teacher_scale: Scale the image by this before the ViT (default: the preset's, 1).
     """
     from creste_lab.data.samples import sample_root
     from creste_lab.labels.commands import labels as run
@@ -132,7 +134,7 @@ def labels(
     if data is not None and root is not None and data != root:
         raise ValueError(f"two dataset folders given, {data} and --root {root}; give one")
     path = run(data or root or sample_root(), preset=preset, out=out, shard=shard, sequences=sequences, limit=limit,
-               teacher_checkpoint=teacher_checkpoint)  # fmt: skip
+               teacher_checkpoint=teacher_checkpoint, teacher_scale=teacher_scale)  # fmt: skip
     print(f"labels: {path}")
 
 

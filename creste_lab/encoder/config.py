@@ -195,12 +195,19 @@ class EncoderConfig:
     bev: BevBackboneConfig = field(default_factory=BevBackboneConfig)
     loss: LossWeights = field(default_factory=LossWeights)
     train: TrainConfig = field(default_factory=TrainConfig)
+    semantic_in_y_bev: bool = False
+    """Append the semantic head's teacher-PCA predictions, lifted and splatted as ``z_rgbd`` is (no fusion layer, no
+    ``f_bev``), to ``y_bev`` as ``teacher_channels`` more channels (a departure: the reference's ``y_bev`` holds only
+    the static, dynamic and elevation heads). Off by default and in the shipped weights."""
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"EncoderConfig.variant must be one of {VARIANTS}, got {self.variant!r}")
         if self.variant == "rgb" and self.splat.lift_depth == "lidar":
             raise ValueError("SplatConfig.lift_depth='lidar' needs the depth input, which the 'rgb' variant does not take")
+        if self.semantic_in_y_bev and self.variant == "frozen_teacher":
+            raise ValueError("EncoderConfig.semantic_in_y_bev needs the semantic head, which the frozen_teacher "
+                             "variant has not")  # fmt: skip
 
     def to_dict(self) -> dict:
         """JSON-serialisable dict."""
@@ -213,7 +220,9 @@ class EncoderConfig:
         r["depth_bins"] = DepthBins(**r["depth_bins"])
         b = dict(d["bev"])
         b["widths"] = tuple(b["widths"])
-        return cls(d["preset"], d["variant"], RgbdConfig(**r), SplatConfig(**d["splat"]), BevBackboneConfig(**b), LossWeights(**d["loss"]), TrainConfig(**d["train"]))
+        return cls(d["preset"], d["variant"], RgbdConfig(**r), SplatConfig(**d["splat"]), BevBackboneConfig(**b),
+                   LossWeights(**d["loss"]), TrainConfig(**d["train"]),
+                   semantic_in_y_bev=bool(d.get("semantic_in_y_bev", False)))  # fmt: skip
 
     def replace(self, **changes) -> EncoderConfig:
         """A copy with top-level fields replaced."""

@@ -42,7 +42,9 @@ def input_contract(model: CresteEncoder, pipeline: PipelineConfig, calib: Calibr
                 "feature_downsample": ds, "feature_hw": [cam.height_px // ds, cam.width_px // ds]},
         "teacher": {"required": model.cfg.variant == "frozen_teacher", "channels": model.cfg.rgbd.teacher_channels},
         "bev_grid": dataclasses.asdict(g),
-        "outputs": {"y_bev": ["static"] * model.cfg.bev.static_dim + ["dynamic"] * model.cfg.bev.dynamic_channels + ["elevation_min_m", "elevation_height_m"],
+        "outputs": {"y_bev": ["static"] * model.cfg.bev.static_dim + ["dynamic"] * model.cfg.bev.dynamic_channels
+                    + ["elevation_min_m", "elevation_height_m"]
+                    + ["semantic"] * (model.cfg.rgbd.teacher_channels if model.cfg.semantic_in_y_bev else 0),
                     "depth_m": "B h w metres"},
     }  # fmt: skip
     if calib is not None:
@@ -51,13 +53,16 @@ def input_contract(model: CresteEncoder, pipeline: PipelineConfig, calib: Calibr
 
 
 def export_encoder(model: CresteEncoder, pipeline: PipelineConfig, out_dir: str | Path, calib: Calibration | None = None) -> Path:
-    """Write ``model.safetensors`` (semantic head dropped) and ``contract.json``; return the folder."""
+    """Write ``model.safetensors`` (semantic head dropped unless ``y_bev`` carries it) and ``contract.json``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    sd = {k: v.detach().contiguous().clone() for k, v in model.state_dict().items() if not k.startswith("rgbd.semantic_head.")}
+    keep_sem = model.cfg.semantic_in_y_bev
+    sd = {k: v.detach().contiguous().clone() for k, v in model.state_dict().items()
+          if keep_sem or not k.startswith("rgbd.semantic_head.")}  # fmt: skip
     atomic_write_bytes(out / "model.safetensors", save(sd))
     rec = {"export_version": EXPORT_VERSION, "encoder_config": model.cfg.to_dict(), "pipeline": pipeline.to_dict(),
-           "contract": input_contract(model, pipeline, calib), "dropped": ["rgbd.semantic_head (distillation only)"]}  # fmt: skip
+           "contract": input_contract(model, pipeline, calib),
+           "dropped": [] if keep_sem else ["rgbd.semantic_head (distillation only)"]}  # fmt: skip
     atomic_write_text(out / "contract.json", json.dumps(rec, indent=1) + "\n")
     return out
 
@@ -106,7 +111,8 @@ def load_exported(path: str | Path) -> tuple[CresteEncoder, dict]:
         model = CresteEncoder(cfg, PipelineConfig.from_dict(rec["pipeline"]))
     except (KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{cpath}: invalid encoder_config / pipeline ({type(e).__name__}: {e})") from e
-    model.rgbd.semantic_head = None  # inference only
+    if not cfg.semantic_in_y_bev:
+        model.rgbd.semantic_head = None  # distillation only
     try:
         model.load_state_dict(load_safetensors(wpath))
     except RuntimeError as e:  # missing/unexpected keys, shape mismatches

@@ -52,11 +52,15 @@ class EncoderOutput:
     """(B, 1, rows, cols) splat weight per cell (soft splat only)."""
     bev: BevOutput
     """The three decoders."""
+    semantic_bev: Tensor | None = None
+    """(B, K, rows, cols) the semantic head lifted into the grid (``EncoderConfig.semantic_in_y_bev``), else None."""
 
     @property
     def y_bev(self) -> Tensor:
-        """(B, C, rows, cols) structured map ``[static | dynamic | elevation]``."""
-        return self.bev.y_bev
+        """(B, C, rows, cols) structured map ``[static | dynamic | elevation]`` (``| semantic`` when configured)."""
+        if self.semantic_bev is None:
+            return self.bev.y_bev
+        return torch.cat([self.bev.y_bev, self.semantic_bev.to(self.bev.y_bev.dtype)], 1)
 
 
 class CresteEncoder(nn.Module):
@@ -110,6 +114,17 @@ class CresteEncoder(nn.Module):
         near = block_nearest_depth(depth_m.to(rgbd.depth_m.dtype), self.cfg.rgbd.feature_downsample, h, w)
         return anchor_lift_depth(rgbd.depth_m, rgbd.depth_probs, near, self.cfg.rgbd.depth_bins)
 
+    def splat_raw(self, rgbd: RgbdOutput, img_feats: Tensor, p2p: Tensor, depth_m: Tensor | None = None) -> Tensor:
+        """Lift and pool per-pixel values into the grid as :meth:`splat` does, but without the height embedding and
+        the fusion layer: (B, C, rows, cols), a cell's weighted mean of what lands in it (0 where nothing does)."""
+        s = self.cfg.splat
+        depth, probs = self.lift_depth(rgbd, depth_m)
+        B, C, h, w = img_feats.shape
+        if s.mode == "soft":
+            pts = expected_points(depth, p2p)
+            return soft_splat(pts, img_feats.reshape(B, C, h * w), self.grid, (s.z_min_m, s.z_max_m)).features
+        return depth_lift_splat(probs, img_feats, self._plan(p2p, h, w)).contiguous()
+
     def splat(self, rgbd: RgbdOutput, img_feats: Tensor, p2p: Tensor, depth_m: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
         """Lift and pool into the grid (the configured splat mode); ``depth_m`` is the (B, 1, H, W) LiDAR
         input, used when ``SplatConfig.lift_depth == "lidar"``."""
@@ -144,4 +159,5 @@ class CresteEncoder(nn.Module):
                 raise InputError(f"the frozen_teacher variant needs teacher features (B, {self.cfg.rgbd.teacher_channels}, h, w), got {None if teacher is None else tuple(teacher.shape)}")
             feats = teacher
         bev_feats, dens = self.splat(out, feats, p2p.to(feats.dtype), depth_m)
-        return EncoderOutput(out, bev_feats, dens, self.bev_net(bev_feats))
+        sem = self.splat_raw(out, out.semantic, p2p.to(feats.dtype), depth_m) if self.cfg.semantic_in_y_bev else None
+        return EncoderOutput(out, bev_feats, dens, self.bev_net(bev_feats), sem)

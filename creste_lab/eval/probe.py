@@ -29,7 +29,7 @@ from creste_lab.reward.evaluate import CLASS_GROUPS, pairwise_auc
 
 __all__ = ["PROBE_TASKS", "ProbeCells", "LinearProbe", "fit_linear_probe", "probe_cells", "range_features",
            "probe_report", "pooled", "subset", "teacher_bev",
-           "sequence_probe_cells", "sequence_teacher_cells"]  # fmt: skip
+           "sequence_probe_cells", "sequence_teacher_cells", "student_semantic_bev"]  # fmt: skip
 
 log = logging.getLogger(__name__)
 
@@ -229,7 +229,8 @@ def pooled(cells: Sequence[ProbeCells]) -> ProbeCells:
 
 
 
-def sequence_probe_cells(pipeline, root, sequence: str, *, every: int = 2, progress: bool = False) -> ProbeCells:
+def sequence_probe_cells(pipeline, root, sequence: str, *, every: int = 2, progress: bool = False,
+                         semantic_model=None) -> ProbeCells:  # fmt: skip
     """The FOV cells of a generated sequence's frames as the runtime's encoder maps them.
 
     Args:
@@ -238,6 +239,8 @@ def sequence_probe_cells(pipeline, root, sequence: str, *, every: int = 2, progr
         sequence: sequence name.
         every: use every ``every``-th frame.
         progress: a tqdm bar.
+        semantic_model: probe :func:`student_semantic_bev` of this model (on the pipeline's inputs) instead of
+            the pipeline's ``y_bev``.
 
     Returns:
         The cells, labelled by the sequence world's terrain.
@@ -255,7 +258,8 @@ def sequence_probe_cells(pipeline, root, sequence: str, *, every: int = 2, progr
     spec = pipeline.spec
     feats, terr = [], []
     for k in tqdm(range(0, len(poses), every), desc=f"probe cells {sequence}", disable=not progress):
-        y = pipeline.perceive(*pipeline.preprocess(ds.frame(sequence, k)))
+        inputs = pipeline.preprocess(ds.frame(sequence, k))
+        y = pipeline.perceive(*inputs) if semantic_model is None else student_semantic_bev(semantic_model, *inputs)
         feats.append(reward_input_from_bev(y, spec)[0].float().cpu().numpy())
         terr.append(world_bev_terrain(world, poses[k], spec.grid))
     return probe_cells(np.stack(feats), np.stack(terr), spec.fov_mask(), spec.grid.cell_centres())
@@ -324,3 +328,29 @@ def sequence_teacher_cells(teacher, root, sequence: str, spec, basis: np.ndarray
         feats.append(teacher_bev(ds.frame(sequence, k), teacher, spec.grid, basis, scale=scale))
         terr.append(world_bev_terrain(world, poses[k], spec.grid))
     return probe_cells(np.stack(feats), np.stack(terr), spec.fov_mask(), spec.grid.cell_centres())
+
+
+def student_semantic_bev(model, rgb: Tensor, depth_m: Tensor, p2p: Tensor) -> Tensor:
+    """The student's distilled teacher features in BEV: its semantic head lifted by its own depth.
+
+    The semantic head predicts the teacher's PCA features per feature pixel (the distillation target); here
+    they are lifted and splatted as ``z_rgbd`` is, without the fusion layer or ``f_bev``
+    (:meth:`~creste_lab.encoder.model.CresteEncoder.splat_raw`, what ``EncoderConfig.semantic_in_y_bev`` appends to
+    ``y_bev``), to show what of the foundation prior the student holds before the BEV decoders.
+
+    Args:
+        model: a :class:`~creste_lab.encoder.model.CresteEncoder` with its semantic head (a training run, not an
+            export, which drops the head).
+        rgb, depth_m, p2p: the model's inputs (``CrestePipeline.preprocess``).
+
+    Returns:
+        (B, K, rows, cols) mean semantic feature per cell (0 where no point lands).
+
+    Raises:
+        ValueError: the model has no semantic head (the frozen-teacher variant).
+    """
+    with torch.inference_mode():
+        out = model.rgbd(rgb, depth_m)
+        if out.semantic is None:
+            raise ValueError("student_semantic_bev: the model has no semantic head (frozen-teacher variant)")
+        return model.splat_raw(out, out.semantic, p2p.to(out.semantic.dtype), depth_m)

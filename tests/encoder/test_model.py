@@ -185,6 +185,30 @@ class TestTargetsAndExport:
         with torch.no_grad():
             torch.testing.assert_close(m2(x, d, p2p).y_bev, m(x, d, p2p).y_bev)
 
+    def test_semantic_in_y_bev_appends_the_lifted_head_and_survives_export(self, tmp_path):
+        torch.manual_seed(0)
+        cfg = dataclasses.replace(tiny_encoder_config(), semantic_in_y_bev=True)
+        assert EncoderConfig.from_dict(cfg.to_dict()) == cfg
+        assert EncoderConfig.from_dict({k: v for k, v in cfg.to_dict().items() if k != "semantic_in_y_bev"}) == \
+            dataclasses.replace(cfg, semantic_in_y_bev=False)  # configs written before the field read as before
+        m = CresteEncoder(cfg, tiny_pipeline()).eval()
+        plain = CresteEncoder(dataclasses.replace(cfg, semantic_in_y_bev=False), tiny_pipeline()).eval()
+        plain.load_state_dict(m.state_dict())
+        export_encoder(m, tiny_pipeline(), tmp_path, tiny_calibration())
+        m2, contract = load_exported(tmp_path)
+        assert m2.rgbd.semantic_head is not None and contract["outputs"]["y_bev"][-8:] == ["semantic"] * 8
+        p2p = torch.tensor(contract["p2p"]["matrix"]).float()[None]
+        x, d = torch.rand(1, 3, 64, 80), torch.zeros(1, 1, 64, 80)
+        with torch.no_grad():
+            y, y0 = m(x, d, p2p).y_bev, plain(x, d, p2p).y_bev
+            torch.testing.assert_close(m2(x, d, p2p).y_bev, y)
+            out = m.rgbd(x, d)
+            torch.testing.assert_close(y[:, : y0.shape[1]], y0)  # the heads' channels are unchanged
+            torch.testing.assert_close(y[:, y0.shape[1] :], m.splat_raw(out, out.semantic, p2p, d))
+        assert len(contract["outputs"]["y_bev"]) == y.shape[1]
+        with pytest.raises(ValueError, match="semantic head"):
+            dataclasses.replace(tiny_encoder_config("frozen_teacher"), semantic_in_y_bev=True)
+
     def test_config_round_trip_and_presets(self):
         for preset in ("lab", "paper"):
             cfg = encoder_config(preset, "rgb")

@@ -120,3 +120,35 @@ def test_teacher_bev_puts_each_return_in_its_cell_with_its_patch():
 def test_tasks_name_known_groups():
     for neg, pos in PROBE_TASKS.values():
         assert set(neg) | set(pos) <= set(CLASS_GROUPS) and not set(neg) & set(pos)
+
+
+def test_student_semantic_bev_lifts_the_semantic_head():
+    import torch
+
+    from creste_lab.config import get_preset
+    from creste_lab.data.coda import CodaDataset
+    from creste_lab.data.samples import SAMPLE_SEQUENCE, sample_root
+    from creste_lab.encoder.commands import load_run
+    from creste_lab.encoder.model import feature_p2p
+    from creste_lab.encoder.targets import sparse_depth_image
+    from creste_lab.eval.probe import student_semantic_bev
+
+    model = load_run(None, preset="lab")
+    # the untrained depth head puts every pixel ~13 m away, mostly off the grid: lift at 6 m instead
+    model.lift_depth = lambda out, depth_m: (torch.full_like(out.depth_m, 6.0), out.depth_probs)
+    frame = CodaDataset(sample_root()).frame(SAMPLE_SEQUENCE, 0)
+    rgb = torch.from_numpy(frame.image_rgb).permute(2, 0, 1)[None].float() / 255
+    depth = torch.from_numpy(sparse_depth_image(frame))[None, None]
+    p2p = torch.from_numpy(feature_p2p(frame.calib, model.cfg.rgbd.feature_downsample))[None].float()
+    m = student_semantic_bev(model, rgb, depth, p2p)
+    grid = get_preset("lab").bev.grid
+    assert m.shape == (1, model.cfg.rgbd.teacher_channels, grid.rows, grid.cols)
+    filled = (m.abs().sum(1) > 0)[0]
+    assert 0 < filled.float().mean() < 1  # the lift covers part of the grid, the rest stays 0
+    with torch.inference_mode():
+        sem = model.rgbd(rgb, depth).semantic
+    # a cell's value is the head's outputs' weighted sum over max(1, total weight) (the reference's "mean"
+    # splat): inside their range widened to 0, channel by channel
+    lo, hi = sem.amin(dim=(0, 2, 3)).clamp(max=0), sem.amax(dim=(0, 2, 3)).clamp(min=0)
+    v = m[0][:, filled]
+    assert torch.all(v >= lo[:, None] - 1e-5) and torch.all(v <= hi[:, None] + 1e-5)

@@ -139,3 +139,23 @@ def test_command_function_forwards_its_arguments(small):
         labels(small, shard="3/2")
     with pytest.raises(ValueError, match="unknown preset"):
         labels(small, preset="nope")
+    with pytest.raises(ValueError, match="teacher_scale must be > 0"):
+        labels(small, teacher_scale=0.0)
+
+
+def test_command_teacher_scale_reaches_the_label_config(monkeypatch, small, tmp_path):
+    import creste_lab.labels.writer as writer
+    from creste_lab.labels.commands import labels
+
+    seen = {}
+
+    def fake_write(root, **kw):
+        seen.update(kw)
+        return kw["out"]
+
+    monkeypatch.setattr(writer, "write_labels", fake_write)
+    labels(small, out=tmp_path / "l", teacher_scale=2.0, progress=False)
+    assert seen["cfg"].teacher_scale == 2.0
+    assert dataclasses.replace(seen["cfg"], teacher_scale=1.0) == label_config("lab")
+    labels(small, out=tmp_path / "l", progress=False)
+    assert seen["cfg"] is None  # the preset's settings
