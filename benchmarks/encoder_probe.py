@@ -59,7 +59,7 @@ def _untrained_export(preset: str) -> Path:
 
 
 def _cells(enc: Path, digest: str, pair: tuple[str, str], cache: Path, every: int) -> ProbeCells:
-    """The cells of one sequence under one encoder (cached by the weights' digest, the sequence and ``every``)."""
+    """The cells of one sequence under one encoder (cached by the export's digest, the sequence and ``every``)."""
     from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
 
     tag = hashlib.sha256(f"{digest}|{Path(pair[0]).resolve()}|{pair[1]}|{every}".encode()).hexdigest()[:16]
@@ -112,7 +112,8 @@ def _teacher_cells(a, held: dict, cache: Path) -> tuple[list[ProbeCells], dict[s
     return [cells(p) for p in a.train], {k: cells(p) for k, p in held.items()}
 
 
-def _semantic_cells(run: Path, a, held: dict, cache: Path) -> tuple[list[ProbeCells], dict[str, ProbeCells]]:
+def _semantic_cells(run: Path, a, held: dict, cache: Path,
+                    lift: str = "depth") -> tuple[list[ProbeCells], dict[str, ProbeCells]]:  # fmt: skip
     """Cells of a run's semantic head lifted into BEV (cached by its newest checkpoint's digest)."""
     from creste_lab.encoder.commands import load_run
     from creste_lab.encoder.train import latest_checkpoint
@@ -125,7 +126,7 @@ def _semantic_cells(run: Path, a, held: dict, cache: Path) -> tuple[list[ProbeCe
     state: dict = {}
 
     def cells(pair):
-        key = f"semantic|{digest}|{Path(pair[0]).resolve()}|{pair[1]}|{a.every}"
+        key = f"semantic|{lift}|{digest}|{Path(pair[0]).resolve()}|{pair[1]}|{a.every}"
         tag = hashlib.sha256(key.encode()).hexdigest()[:16]
         f = cache / f"{tag}.npz"
         if f.exists():
@@ -135,7 +136,7 @@ def _semantic_cells(run: Path, a, held: dict, cache: Path) -> tuple[list[ProbeCe
             state["model"] = load_run(run)
             state["pipe"] = CrestePipeline.from_exports(run / "export", None, RuntimeConfig(precision="fp32"))
         c = sequence_probe_cells(state["pipe"], pair[0], pair[1], every=a.every, progress=True,
-                                 semantic_model=state["model"])  # fmt: skip
+                                 semantic_model=state["model"], semantic_lift=lift)  # fmt: skip
         np.savez(f, features=c.features, group=c.group, xy_m=c.xy_m)
         return c
 
@@ -149,6 +150,7 @@ def main() -> None:
     ap.add_argument("--heldout", nargs="+", required=True, help="NAME=ROOT:SEQUENCE of held-out areas")
     ap.add_argument("--semantic", nargs="*", default=[], help="NAME=RUN_DIR (a train-encoder run with export/): "
                     "also probe the run's semantic head lifted into BEV (eval.probe.student_semantic_bev)")
+    ap.add_argument("--semantic-lidar", action="store_true", help="also lift the semantic heads by the LiDAR")
     ap.add_argument("--every", type=int, default=2, help="use every n-th frame")
     ap.add_argument("--no-untrained", action="store_true", help="skip the untrained network")
     ap.add_argument("--teacher", action="store_true", help="also probe the teacher's features lifted by the LiDAR")
@@ -178,7 +180,9 @@ def main() -> None:
                      "models": {}}  # fmt: skip
     sets: dict[str, tuple[list[ProbeCells], dict[str, ProbeCells]]] = {}
     for name, enc in encoders.items():
-        digest = hashlib.sha256((Path(enc) / "model.safetensors").read_bytes()).hexdigest()
+        # weights and contract: one set of weights exported with other settings (the lift) maps differently
+        digest = hashlib.sha256((Path(enc) / "model.safetensors").read_bytes()
+                                + (Path(enc) / "contract.json").read_bytes()).hexdigest()  # fmt: skip
         sets[name] = ([_cells(Path(enc), digest, p, cache, a.every) for p in a.train],
                       {k: _cells(Path(enc), digest, p, cache, a.every) for k, p in held.items()})  # fmt: skip
     first = next(iter(sets))
@@ -187,6 +191,8 @@ def main() -> None:
     for spec in a.semantic:
         name, _, run = spec.partition("=")
         sets[f"{name} semantic head"] = _semantic_cells(Path(run), a, held, cache)
+        if a.semantic_lidar:
+            sets[f"{name} semantic head (LiDAR lift)"] = _semantic_cells(Path(run), a, held, cache, lift="lidar")
     if a.teacher:
         sets["teacher (LiDAR lift)"] = _teacher_cells(a, held, cache)
     views = {"all FOV cells": None}

@@ -29,7 +29,7 @@ from creste_lab.reward.evaluate import CLASS_GROUPS, pairwise_auc
 
 __all__ = ["PROBE_TASKS", "ProbeCells", "LinearProbe", "fit_linear_probe", "probe_cells", "range_features",
            "probe_report", "pooled", "subset", "teacher_bev",
-           "sequence_probe_cells", "sequence_teacher_cells", "student_semantic_bev"]  # fmt: skip
+           "sequence_probe_cells", "sequence_teacher_cells", "student_semantic_bev", "lidar_lift"]  # fmt: skip
 
 log = logging.getLogger(__name__)
 
@@ -230,7 +230,7 @@ def pooled(cells: Sequence[ProbeCells]) -> ProbeCells:
 
 
 def sequence_probe_cells(pipeline, root, sequence: str, *, every: int = 2, progress: bool = False,
-                         semantic_model=None) -> ProbeCells:  # fmt: skip
+                         semantic_model=None, semantic_lift: str = "depth") -> ProbeCells:  # fmt: skip
     """The FOV cells of a generated sequence's frames as the runtime's encoder maps them.
 
     Args:
@@ -241,6 +241,8 @@ def sequence_probe_cells(pipeline, root, sequence: str, *, every: int = 2, progr
         progress: a tqdm bar.
         semantic_model: probe :func:`student_semantic_bev` of this model (on the pipeline's inputs) instead of
             the pipeline's ``y_bev``.
+        semantic_lift: ``"depth"`` (the model's own lift) or ``"lidar"`` (:func:`lidar_lift` of the head's output:
+            the head without the depth's errors).
 
     Returns:
         The cells, labelled by the sequence world's terrain.
@@ -258,8 +260,16 @@ def sequence_probe_cells(pipeline, root, sequence: str, *, every: int = 2, progr
     spec = pipeline.spec
     feats, terr = [], []
     for k in tqdm(range(0, len(poses), every), desc=f"probe cells {sequence}", disable=not progress):
-        inputs = pipeline.preprocess(ds.frame(sequence, k))
-        y = pipeline.perceive(*inputs) if semantic_model is None else student_semantic_bev(semantic_model, *inputs)
+        frame = ds.frame(sequence, k)
+        inputs = pipeline.preprocess(frame)
+        if semantic_model is None:
+            y = pipeline.perceive(*inputs)
+        elif semantic_lift == "depth":
+            y = student_semantic_bev(semantic_model, *inputs)
+        else:
+            with torch.inference_mode():
+                sem = semantic_model.rgbd(inputs[0], inputs[1]).semantic[0].permute(1, 2, 0).float().numpy()
+            y = torch.from_numpy(lidar_lift(frame, sem, pipeline.pipeline.bev.grid))[None]
         feats.append(reward_input_from_bev(y, spec)[0].float().cpu().numpy())
         terr.append(world_bev_terrain(world, poses[k], spec.grid))
     return probe_cells(np.stack(feats), np.stack(terr), spec.fov_mask(), spec.grid.cell_centres())
@@ -284,22 +294,36 @@ def teacher_bev(frame, teacher, grid, basis: np.ndarray | None = None, *, stride
     Returns:
         (K or D, rows, cols) float32.
     """
-    from creste_lab.geometry import project_lidar_to_image
-
     cal = frame.calib
     if scale == 1.0:
         tf = teacher.features(frame.image_rgb, stride=stride)
     else:
         hw = teacher.input_size(cal.height_px, cal.width_px, scale=scale, stride=stride)
         tf = teacher.features(frame.image_rgb, input_hw=hw, stride=stride)
-    tok = tf.features if basis is None else tf.features @ basis
-    h, w = tok.shape[:2]
+    return lidar_lift(frame, tf.features if basis is None else tf.features @ basis, grid)
+
+
+def lidar_lift(frame, features: np.ndarray, grid) -> np.ndarray:
+    """Place an image-aligned feature grid in BEV by the LiDAR: each return takes the feature of its pixel's cell.
+
+    Args:
+        frame: a :class:`~creste_lab.types.SensorFrame` (its points, calibration and image size).
+        features: (h, w, C) features on a regular grid over the whole image (ViT patches, a head's output).
+        grid: the BEV grid (LiDAR frame).
+
+    Returns:
+        (C, rows, cols) float32: the mean feature of the returns in each cell, 0 where none.
+    """
+    from creste_lab.geometry import project_lidar_to_image
+
+    cal = frame.calib
+    h, w = features.shape[:2]
     proj = project_lidar_to_image(frame.points_lidar, cal.K, cal.T_rect_lidar, cal.height_px, cal.width_px)
     k = proj.kept
     uv = proj.uv[k]
     row = np.clip((uv[:, 1] / cal.height_px * h).astype(np.int64), 0, h - 1)
     col = np.clip((uv[:, 0] / cal.width_px * w).astype(np.int64), 0, w - 1)
-    f = tok[row, col]
+    f = features[row, col]
     rc, inside = grid.world_to_index(frame.points_lidar[k, :2].astype(np.float64))
     rc, f = rc[inside], f[inside]
     flat = rc[:, 0] * grid.cols + rc[:, 1]
