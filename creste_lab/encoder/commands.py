@@ -42,6 +42,7 @@ def train_encoder(
     mover_depth_weight: float = 1.0,
     dynamic_class_weights: tuple[float, ...] | None = None,
     lift_depth: str = "predicted",
+    semantic_in_y_bev: bool = False,
     max_steps: int | None = None,
     resume: bool = True,
     export: bool = True,
@@ -75,6 +76,8 @@ def train_encoder(
             ``dynamic_weighting``).
         lift_depth: ``predicted`` (the depth head's, the paper) or ``lidar`` (the LiDAR return where a
             feature pixel has one, the prediction elsewhere; ``SplatConfig.lift_depth``).
+        semantic_in_y_bev: append the semantic head, lifted like ``z_rgbd``, to the exported ``y_bev``
+            (``EncoderConfig.semantic_in_y_bev``; training is the same, only the export's output changes).
         max_steps: stop each stage after this many steps (smoke runs).
         resume: continue from the newest checkpoint in ``out``.
         export: write the inference model and its input contract to ``out/export``.
@@ -91,6 +94,7 @@ def train_encoder(
     cfg = encoder_config(preset, variant)
     cfg = dataclasses.replace(
         cfg,
+        semantic_in_y_bev=semantic_in_y_bev,
         splat=dataclasses.replace(cfg.splat, mode=splat_mode, lift_depth=lift_depth),
         bev=dataclasses.replace(cfg.bev, dynamic_loss=dynamic_loss),
         loss=dataclasses.replace(cfg.loss, mover_depth=mover_depth_weight),
