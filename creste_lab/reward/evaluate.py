@@ -50,6 +50,8 @@ __all__ = [
     "oracle_reward",
     "pairwise_auc",
     "cost_ranking",
+    "cost_by_range",
+    "RANGE_BINS_M",
 ]
 
 
@@ -349,6 +351,61 @@ def cost_ranking(
         within_frame=conc / pairs if pairs else math.nan, pooled=pc / pp if pp else math.nan, per_pair=per_pair,
         group_mean_cost=means, cells=int(len(lv_all)),
     )  # fmt: skip
+
+
+RANGE_BINS_M: tuple[float, ...] = (0.0, 3.0, 6.0, 9.0, 12.0, 20.0)
+"""Edges of the range bins of :func:`cost_by_range`, metres from the robot."""
+
+
+def cost_by_range(reward: Tensor | np.ndarray, demos: DemoSet, world_of: Callable[[str], object], *,
+                  bins_m: Sequence[float] = RANGE_BINS_M) -> dict[str, dict[str, float]]:  # fmt: skip
+    """Mean learned cost by distance from the robot and class group: does a reward price terrain or range?
+
+    The cost of a frame is −r min–max normalised over its FOV cells (0 = the frame's cheapest, 1 = its dearest), as
+    the planner sees it. A reward that prices terrain has class differences within each range bin and a flat "all"
+    column; one that prices range has the reverse (measured on the encoder's ``y_bev``: ``docs/results.md``).
+
+    Args:
+        reward: (N, H, W) learned reward of every window of ``demos``.
+        demos: the windows.
+        world_of: area name → world (for the terrain classes).
+        bins_m: range bin edges, metres.
+
+    Returns:
+        ``{"lo-hi m": {"all": mean, group: mean, ...}}`` (groups of :data:`CLASS_GROUPS` present in the bin).
+
+    Raises:
+        ValueError: ``reward`` does not match the windows.
+    """
+    from creste_lab.reward.bev_inputs import world_bev_terrain
+
+    r = reward.detach().cpu().numpy() if isinstance(reward, Tensor) else np.asarray(reward)
+    if r.shape != tuple(demos.cost.shape):
+        raise ValueError(f"cost_by_range: reward {r.shape} must match the demos' cost {tuple(demos.cost.shape)}")
+    fov = demos.spec.fov_mask()
+    xy = demos.grid.cell_centres()[fov]
+    rng_m = np.hypot(xy[:, 0], xy[:, 1])
+    group_of = np.full(256, -1, np.int64)
+    for g, classes in enumerate(CLASS_GROUPS.values()):
+        for c in classes:
+            group_of[int(c)] = g
+    cost = -r[:, fov].astype(np.float64)
+    lo, hi = cost.min(1, keepdims=True), cost.max(1, keepdims=True)
+    cost = (cost - lo) / np.where(hi > lo, hi - lo, 1.0)
+    groups = np.stack([group_of[world_bev_terrain(world_of(w.area), w.pose_xyyaw, demos.grid)[fov]]
+                       for w in demos.windows])  # fmt: skip
+    out: dict[str, dict[str, float]] = {}
+    for a, b in zip(bins_m[:-1], bins_m[1:]):
+        m = (rng_m >= a) & (rng_m < b)
+        if not m.any():
+            continue
+        row = {"all": float(cost[:, m].mean())}
+        for g, name in enumerate(CLASS_GROUPS):
+            sel = groups[:, m] == g
+            if sel.any():
+                row[name] = float(cost[:, m][sel].mean())
+        out[f"{a:g}-{b:g} m"] = row
+    return out
 
 
 def evaluate_reward(
