@@ -58,33 +58,68 @@ def _untrained_export(preset: str) -> Path:
     return export_encoder(load_run(None, preset=preset), get_preset(preset), out)
 
 
-def _cells(enc: Path, digest: str, pair: tuple[str, str], cache: Path, every: int) -> ProbeCells:
-    """The cells of one sequence under one encoder (cached by the export's digest, the sequence and ``every``)."""
-    from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
-
-    tag = hashlib.sha256(f"{digest}|{Path(pair[0]).resolve()}|{pair[1]}|{every}".encode()).hexdigest()[:16]
-    f = cache / f"{tag}.npz"
+def _cached(cache: Path, key: str, compute) -> ProbeCells:
+    """``compute()``'s cells, stored once under ``cache`` by the digest of ``key`` (written atomically)."""
+    f = cache / f"{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
     if f.exists():
         z = np.load(f)
         return ProbeCells(z["features"], z["group"], z["xy_m"])
-    pipe = CrestePipeline.from_exports(enc, None, RuntimeConfig(precision="fp32"))
-    c = sequence_probe_cells(pipe, pair[0], pair[1], every=every, progress=True)
+    c = compute()
     tmp = f.with_suffix(".tmp.npz")
     np.savez(tmp, features=c.features, group=c.group, xy_m=c.xy_m)
     tmp.replace(f)
     return c
 
 
+def _encoder_cells(enc: Path, a, held: dict, cache: Path) -> tuple[list[ProbeCells], dict[str, ProbeCells]]:
+    """Cells of an export's ``y_bev`` (cached by the export's digest, the sequence and ``every``)."""
+    from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
+
+    # weights and contract: one set of weights exported with other settings (the lift) maps differently
+    digest = hashlib.sha256((enc / "model.safetensors").read_bytes() + (enc / "contract.json").read_bytes()).hexdigest()
+    state: dict = {}
+
+    def compute(pair):
+        if not state:
+            state["pipe"] = CrestePipeline.from_exports(enc, None, RuntimeConfig(precision="fp32"))
+        return sequence_probe_cells(state["pipe"], pair[0], pair[1], every=a.every, progress=True)
+
+    def cells(pair):
+        return _cached(cache, f"{digest}|{Path(pair[0]).resolve()}|{pair[1]}|{a.every}", lambda: compute(pair))
+
+    return [cells(p) for p in a.train], {k: cells(p) for k, p in held.items()}
+
+
 def _teacher_cells(a, held: dict, cache: Path) -> tuple[list[ProbeCells], dict[str, ProbeCells]]:
     """Cells of :func:`~creste_lab.eval.probe.teacher_bev` maps (PCA basis fitted on the first training sequence)."""
     from creste_lab.config import get_preset
-    from creste_lab.data.coda import CodaDataset
     from creste_lab.eval.probe import sequence_teacher_cells
-    from creste_lab.labels.teacher import load_teacher
     from creste_lab.reward.config import reward_grid
 
-    teacher = load_teacher()
     spec = reward_grid(get_preset(a.preset).bev)
+    root = a.train[0][0]
+    state: dict = {}
+
+    def compute(pair):
+        if not state:  # the teacher and its PCA basis only when some cells are not cached
+            state["teacher"], state["basis"] = _teacher_and_basis(a)
+        return sequence_teacher_cells(state["teacher"], pair[0], pair[1], spec, state["basis"], every=a.every,
+                                      scale=a.teacher_scale, progress=True)  # fmt: skip
+
+    def cells(pair):
+        key = (f"teacher|{a.teacher_dims}|{a.teacher_scale}|{Path(pair[0]).resolve()}|{pair[1]}|{a.every}|"
+               f"{Path(root).resolve()}")  # fmt: skip
+        return _cached(cache, key, lambda: compute(pair))
+
+    return [cells(p) for p in a.train], {k: cells(p) for k, p in held.items()}
+
+
+def _teacher_and_basis(a):
+    """The teacher and a PCA basis of its tokens on every 10th frame of the first training sequence."""
+    from creste_lab.data.coda import CodaDataset
+    from creste_lab.labels.teacher import load_teacher
+
+    teacher = load_teacher()
     root, seq = a.train[0]
     ds = CodaDataset(root)
     cal = ds.frame(seq, 0).calib
@@ -95,21 +130,7 @@ def _teacher_cells(a, held: dict, cache: Path) -> tuple[list[ProbeCells], dict[s
     _, _, vt = np.linalg.svd(toks - mean, full_matrices=False)
     basis = vt[: a.teacher_dims].T.astype(np.float32)
     log.info("teacher PCA: %d tokens, %d dims", len(toks), basis.shape[1])
-
-    def cells(pair):
-        key = (f"teacher|{a.teacher_dims}|{a.teacher_scale}|{Path(pair[0]).resolve()}|{pair[1]}|{a.every}|"
-               f"{Path(root).resolve()}")  # fmt: skip
-        tag = hashlib.sha256(key.encode()).hexdigest()[:16]
-        f = cache / f"{tag}.npz"
-        if f.exists():
-            z = np.load(f)
-            return ProbeCells(z["features"], z["group"], z["xy_m"])
-        c = sequence_teacher_cells(teacher, pair[0], pair[1], spec, basis, every=a.every, scale=a.teacher_scale,
-                                   progress=True)  # fmt: skip
-        np.savez(f, features=c.features, group=c.group, xy_m=c.xy_m)
-        return c
-
-    return [cells(p) for p in a.train], {k: cells(p) for k, p in held.items()}
+    return teacher, basis
 
 
 def _semantic_cells(run: Path, a, held: dict, cache: Path,
@@ -125,20 +146,16 @@ def _semantic_cells(run: Path, a, held: dict, cache: Path,
     digest = hashlib.sha256(Path(str(ck).replace(".json", ".model.safetensors")).read_bytes()).hexdigest()
     state: dict = {}
 
-    def cells(pair):
-        key = f"semantic|{lift}|{digest}|{Path(pair[0]).resolve()}|{pair[1]}|{a.every}"
-        tag = hashlib.sha256(key.encode()).hexdigest()[:16]
-        f = cache / f"{tag}.npz"
-        if f.exists():
-            z = np.load(f)
-            return ProbeCells(z["features"], z["group"], z["xy_m"])
+    def compute(pair):
         if not state:
             state["model"] = load_run(run)
             state["pipe"] = CrestePipeline.from_exports(run / "export", None, RuntimeConfig(precision="fp32"))
-        c = sequence_probe_cells(state["pipe"], pair[0], pair[1], every=a.every, progress=True,
-                                 semantic_model=state["model"], semantic_lift=lift)  # fmt: skip
-        np.savez(f, features=c.features, group=c.group, xy_m=c.xy_m)
-        return c
+        return sequence_probe_cells(state["pipe"], pair[0], pair[1], every=a.every, progress=True,
+                                    semantic_model=state["model"], semantic_lift=lift)  # fmt: skip
+
+    def cells(pair):
+        key = f"semantic|{lift}|{digest}|{Path(pair[0]).resolve()}|{pair[1]}|{a.every}"
+        return _cached(cache, key, lambda: compute(pair))
 
     return [cells(p) for p in a.train], {k: cells(p) for k, p in held.items()}
 
@@ -180,11 +197,7 @@ def main() -> None:
                      "models": {}}  # fmt: skip
     sets: dict[str, tuple[list[ProbeCells], dict[str, ProbeCells]]] = {}
     for name, enc in encoders.items():
-        # weights and contract: one set of weights exported with other settings (the lift) maps differently
-        digest = hashlib.sha256((Path(enc) / "model.safetensors").read_bytes()
-                                + (Path(enc) / "contract.json").read_bytes()).hexdigest()  # fmt: skip
-        sets[name] = ([_cells(Path(enc), digest, p, cache, a.every) for p in a.train],
-                      {k: _cells(Path(enc), digest, p, cache, a.every) for k, p in held.items()})  # fmt: skip
+        sets[name] = _encoder_cells(Path(enc), a, held, cache)
     first = next(iter(sets))
     sets["position only"] = ([range_features(c) for c in sets[first][0]],
                              {k: range_features(v) for k, v in sets[first][1].items()})  # fmt: skip

@@ -114,29 +114,29 @@ class CresteEncoder(nn.Module):
         near = block_nearest_depth(depth_m.to(rgbd.depth_m.dtype), self.cfg.rgbd.feature_downsample, h, w)
         return anchor_lift_depth(rgbd.depth_m, rgbd.depth_probs, near, self.cfg.rgbd.depth_bins)
 
+    def _pool(self, values: Tensor, pts: Tensor, probs: Tensor, p2p: Tensor, h: int,
+              w: int) -> tuple[Tensor, Tensor | None]:  # fmt: skip
+        """Pool (B, C, h·w) per-pixel values into the grid in the configured splat mode: (features, density | None)."""
+        s = self.cfg.splat
+        if s.mode == "soft":
+            res = soft_splat(pts, values, self.grid, (s.z_min_m, s.z_max_m))
+            return res.features, res.density
+        bev = depth_lift_splat(probs, values.reshape(values.shape[0], -1, h, w), self._plan(p2p, h, w))
+        return bev.contiguous(), None
+
     def splat_raw(self, rgbd: RgbdOutput, img_feats: Tensor, p2p: Tensor, depth_m: Tensor | None = None) -> Tensor:
         """Lift and pool per-pixel values into the grid as :meth:`splat` does, but without the height embedding and
         the fusion layer: (B, C, rows, cols), a cell's weighted mean of what lands in it (0 where nothing does)."""
-        s = self.cfg.splat
         depth, probs = self.lift_depth(rgbd, depth_m)
         B, C, h, w = img_feats.shape
-        if s.mode == "soft":
-            pts = expected_points(depth, p2p)
-            return soft_splat(pts, img_feats.reshape(B, C, h * w), self.grid, (s.z_min_m, s.z_max_m)).features
-        return depth_lift_splat(probs, img_feats, self._plan(p2p, h, w)).contiguous()
+        return self._pool(img_feats.reshape(B, C, h * w), expected_points(depth, p2p), probs, p2p, h, w)[0]
 
     def splat(self, rgbd: RgbdOutput, img_feats: Tensor, p2p: Tensor, depth_m: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
         """Lift and pool into the grid (the configured splat mode); ``depth_m`` is the (B, 1, H, W) LiDAR
         input, used when ``SplatConfig.lift_depth == "lidar"``."""
-        s = self.cfg.splat
         depth, probs = self.lift_depth(rgbd, depth_m)
         pts, fused = self.lift(img_feats, depth, p2p)
-        if s.mode == "soft":
-            res = soft_splat(pts, fused, self.grid, (s.z_min_m, s.z_max_m))
-            return res.features, res.density
-        B, _, h, w = img_feats.shape
-        bev = depth_lift_splat(probs, fused.reshape(B, -1, h, w), self._plan(p2p, h, w))
-        return bev.contiguous(), None
+        return self._pool(fused, pts, probs, p2p, *img_feats.shape[-2:])
 
     def forward(self, rgb: Tensor, depth_m: Tensor | None, p2p: Tensor, teacher: Tensor | None = None) -> EncoderOutput:
         """Run Θ.
@@ -158,6 +158,13 @@ class CresteEncoder(nn.Module):
             if teacher is None or teacher.shape != (rgb.shape[0], self.cfg.rgbd.teacher_channels) + tuple(feats.shape[-2:]):
                 raise InputError(f"the frozen_teacher variant needs teacher features (B, {self.cfg.rgbd.teacher_channels}, h, w), got {None if teacher is None else tuple(teacher.shape)}")
             feats = teacher
-        bev_feats, dens = self.splat(out, feats, p2p.to(feats.dtype), depth_m)
-        sem = self.splat_raw(out, out.semantic, p2p.to(feats.dtype), depth_m) if self.cfg.semantic_in_y_bev else None
+        p2p = p2p.to(feats.dtype)
+        # as self.splat, keeping the lift's depth and points for the semantic channels (one lift for both)
+        depth, probs = self.lift_depth(out, depth_m)
+        pts, fused = self.lift(feats, depth, p2p)
+        h, w = feats.shape[-2:]
+        bev_feats, dens = self._pool(fused, pts, probs, p2p, h, w)
+        sem = None
+        if self.cfg.semantic_in_y_bev:
+            sem = self._pool(out.semantic.reshape(*out.semantic.shape[:2], h * w), pts, probs, p2p, h, w)[0]
         return EncoderOutput(out, bev_feats, dens, self.bev_net(bev_feats), sem)

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from creste_lab.reward.evaluate import CLASS_GROUPS, pairwise_auc
+from creste_lab.reward.evaluate import CLASS_GROUPS, class_group_index, pairwise_auc
 
 __all__ = ["PROBE_TASKS", "ProbeCells", "LinearProbe", "fit_linear_probe", "probe_cells", "range_features",
            "probe_report", "pooled", "subset", "teacher_bev",
@@ -81,10 +81,7 @@ def probe_cells(features: Tensor | np.ndarray, terrain: np.ndarray, fov: np.ndar
     if f.ndim != 4 or not fits:
         raise ValueError(f"probe_cells: features (N, C, H, W) {f.shape}, terrain (N, H, W) {t.shape}, fov (H, W) "
                          f"{fov.shape} and cell_xy_m (H, W, 2) {cell_xy_m.shape} do not fit together")  # fmt: skip
-    group_of = np.full(256, -1, np.int64)
-    for g, classes in enumerate(CLASS_GROUPS.values()):
-        for c in classes:
-            group_of[int(c)] = g
+    group_of = class_group_index()
     feats = np.moveaxis(f, 1, -1)[:, fov].reshape(-1, f.shape[1]).astype(np.float32)
     groups = group_of[t[:, fov].reshape(-1).astype(np.int64)]
     xy = np.broadcast_to(cell_xy_m[fov], (f.shape[0], int(fov.sum()), 2)).reshape(-1, 2).astype(np.float32)
@@ -228,6 +225,25 @@ def pooled(cells: Sequence[ProbeCells]) -> ProbeCells:
                       np.concatenate([c.xy_m for c in cells]))  # fmt: skip
 
 
+def _sequence_cells(root, sequence: str, spec, maps, *, every: int, desc: str, progress: bool) -> ProbeCells:
+    """Cells of every ``every``-th frame of a generated sequence: ``maps(frame)`` → (C, H, W) on the reward grid
+    ``spec``, labelled by the sequence world's terrain."""
+    from tqdm.auto import tqdm
+
+    from creste_lab.data.coda import CodaDataset
+    from creste_lab.reward.bev_inputs import world_bev_terrain
+    from creste_lab.sim.groundtruth import load_ground_truth
+
+    ds = CodaDataset(root)
+    world = load_ground_truth(root, sequence).world
+    traj = ds.poses(sequence)
+    poses = np.c_[traj.xyz_m[:, :2], traj.yaw_rad]
+    feats, terr = [], []
+    for k in tqdm(range(0, len(poses), every), desc=f"{desc} {sequence}", disable=not progress):
+        feats.append(maps(ds.frame(sequence, k)))
+        terr.append(world_bev_terrain(world, poses[k], spec.grid))
+    return probe_cells(np.stack(feats), np.stack(terr), spec.fov_mask(), spec.grid.cell_centres())
+
 
 def sequence_probe_cells(pipeline, root, sequence: str, *, every: int = 2, progress: bool = False,
                          semantic_model=None, semantic_lift: str = "depth") -> ProbeCells:  # fmt: skip
@@ -247,20 +263,9 @@ def sequence_probe_cells(pipeline, root, sequence: str, *, every: int = 2, progr
     Returns:
         The cells, labelled by the sequence world's terrain.
     """
-    from tqdm.auto import tqdm
+    from creste_lab.reward.bev_inputs import reward_input_from_bev
 
-    from creste_lab.data.coda import CodaDataset
-    from creste_lab.reward.bev_inputs import reward_input_from_bev, world_bev_terrain
-    from creste_lab.sim.groundtruth import load_ground_truth
-
-    ds = CodaDataset(root)
-    world = load_ground_truth(root, sequence).world
-    traj = ds.poses(sequence)
-    poses = np.c_[traj.xyz_m[:, :2], traj.yaw_rad]
-    spec = pipeline.spec
-    feats, terr = [], []
-    for k in tqdm(range(0, len(poses), every), desc=f"probe cells {sequence}", disable=not progress):
-        frame = ds.frame(sequence, k)
+    def maps(frame) -> np.ndarray:
         inputs = pipeline.preprocess(frame)
         if semantic_model is None:
             y = pipeline.perceive(*inputs)
@@ -270,9 +275,9 @@ def sequence_probe_cells(pipeline, root, sequence: str, *, every: int = 2, progr
             with torch.inference_mode():
                 sem = semantic_model.rgbd(inputs[0], inputs[1]).semantic[0].permute(1, 2, 0).float().numpy()
             y = torch.from_numpy(lidar_lift(frame, sem, pipeline.pipeline.bev.grid))[None]
-        feats.append(reward_input_from_bev(y, spec)[0].float().cpu().numpy())
-        terr.append(world_bev_terrain(world, poses[k], spec.grid))
-    return probe_cells(np.stack(feats), np.stack(terr), spec.fov_mask(), spec.grid.cell_centres())
+        return reward_input_from_bev(y, pipeline.spec)[0].float().cpu().numpy()
+
+    return _sequence_cells(root, sequence, pipeline.spec, maps, every=every, desc="probe cells", progress=progress)
 
 
 def teacher_bev(frame, teacher, grid, basis: np.ndarray | None = None, *, stride: int = 14,
@@ -295,11 +300,8 @@ def teacher_bev(frame, teacher, grid, basis: np.ndarray | None = None, *, stride
         (K or D, rows, cols) float32.
     """
     cal = frame.calib
-    if scale == 1.0:
-        tf = teacher.features(frame.image_rgb, stride=stride)
-    else:
-        hw = teacher.input_size(cal.height_px, cal.width_px, scale=scale, stride=stride)
-        tf = teacher.features(frame.image_rgb, input_hw=hw, stride=stride)
+    hw = teacher.input_size(cal.height_px, cal.width_px, scale=scale, stride=stride)
+    tf = teacher.features(frame.image_rgb, input_hw=hw, stride=stride)
     return lidar_lift(frame, tf.features if basis is None else tf.features @ basis, grid)
 
 
@@ -337,21 +339,8 @@ def lidar_lift(frame, features: np.ndarray, grid) -> np.ndarray:
 def sequence_teacher_cells(teacher, root, sequence: str, spec, basis: np.ndarray | None = None, *, every: int = 2,
                            scale: float = 1.0, progress: bool = False) -> ProbeCells:  # fmt: skip
     """:func:`sequence_probe_cells` for :func:`teacher_bev` maps on the reward grid ``spec``."""
-    from tqdm.auto import tqdm
-
-    from creste_lab.data.coda import CodaDataset
-    from creste_lab.reward.bev_inputs import world_bev_terrain
-    from creste_lab.sim.groundtruth import load_ground_truth
-
-    ds = CodaDataset(root)
-    world = load_ground_truth(root, sequence).world
-    traj = ds.poses(sequence)
-    poses = np.c_[traj.xyz_m[:, :2], traj.yaw_rad]
-    feats, terr = [], []
-    for k in tqdm(range(0, len(poses), every), desc=f"teacher cells {sequence}", disable=not progress):
-        feats.append(teacher_bev(ds.frame(sequence, k), teacher, spec.grid, basis, scale=scale))
-        terr.append(world_bev_terrain(world, poses[k], spec.grid))
-    return probe_cells(np.stack(feats), np.stack(terr), spec.fov_mask(), spec.grid.cell_centres())
+    return _sequence_cells(root, sequence, spec, lambda f: teacher_bev(f, teacher, spec.grid, basis, scale=scale),
+                           every=every, desc="teacher cells", progress=progress)  # fmt: skip
 
 
 def student_semantic_bev(model, rgb: Tensor, depth_m: Tensor, p2p: Tensor) -> Tensor:

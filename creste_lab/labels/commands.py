@@ -60,9 +60,7 @@ def labels(
     from creste_lab.labels.writer import default_label_dir, parse_shard, write_labels
 
     cfg = None
-    if teacher_scale is not None:
-        if not teacher_scale > 0:
-            raise ValueError(f"labels: teacher_scale must be > 0, got {teacher_scale}")
+    if teacher_scale is not None:  # LabelConfig rejects a scale <= 0
         cfg = dataclasses.replace(label_config(get_preset(preset)), teacher_scale=float(teacher_scale))
     out = Path(out) if out is not None else default_label_dir(root, preset)
     sharded = parse_shard(shard)[1] > 1

@@ -89,6 +89,8 @@ class LabelConfig:
             raise ValueError("LabelConfig: keyframe_stride >= 1, static_horizon >= 1, elevation_horizon >= 0")
         if self.teacher_facet not in ("token", "key"):
             raise ValueError(f"LabelConfig.teacher_facet must be 'token' or 'key', got {self.teacher_facet!r}")
+        if not self.teacher_scale > 0:
+            raise ValueError(f"LabelConfig.teacher_scale must be > 0, got {self.teacher_scale}")
 
     def to_dict(self) -> dict:
         """JSON-serialisable dict."""

@@ -52,6 +52,7 @@ __all__ = [
     "cost_ranking",
     "cost_by_range",
     "RANGE_BINS_M",
+    "class_group_index",
 ]
 
 
@@ -233,6 +234,15 @@ CLASS_GROUPS: dict[str, tuple[Terrain, ...]] = {
 """Terrain groups of the per-class-pair ranking, in the operator's order of preference (cost per metre:
 paved 1, grass 2.5, dirt 3, then the lethal road, curbs and obstacles)."""
 
+def class_group_index() -> np.ndarray:
+    """(256,) int64 terrain class value → index into ``list(CLASS_GROUPS)`` (-1 for a class of no group)."""
+    group_of = np.full(256, -1, np.int64)
+    for g, classes in enumerate(CLASS_GROUPS.values()):
+        for c in classes:
+            group_of[int(c)] = g
+    return group_of
+
+
 _GROUP_PAIRS = (
     ("paved", "grass"), ("paved", "dirt"), ("grass", "dirt"), ("paved", "road"), ("grass", "road"),
     ("dirt", "road"), ("paved", "curb"), ("paved", "obstacle"), ("grass", "curb"),
@@ -324,11 +334,8 @@ def cost_ranking(
     fov = demos.spec.fov_mask()
     conc = pairs = 0.0
     all_true, all_pred, all_group = [], [], []
-    group_of = np.full(256, -1, np.int64)
+    group_of = class_group_index()
     names = list(CLASS_GROUPS)
-    for g, classes in enumerate(CLASS_GROUPS.values()):
-        for c in classes:
-            group_of[int(c)] = g
     for k, w in enumerate(demos.windows):
         c = demos.cost[k].numpy()[fov].astype(np.float64)
         lv = np.where(np.isfinite(c), np.round(c / level_step), np.inf)
@@ -385,13 +392,8 @@ def cost_by_range(reward: Tensor | np.ndarray, demos: DemoSet, world_of: Callabl
     fov = demos.spec.fov_mask()
     xy = demos.grid.cell_centres()[fov]
     rng_m = np.hypot(xy[:, 0], xy[:, 1])
-    group_of = np.full(256, -1, np.int64)
-    for g, classes in enumerate(CLASS_GROUPS.values()):
-        for c in classes:
-            group_of[int(c)] = g
-    cost = -r[:, fov].astype(np.float64)
-    lo, hi = cost.min(1, keepdims=True), cost.max(1, keepdims=True)
-    cost = (cost - lo) / np.where(hi > lo, hi - lo, 1.0)
+    group_of = class_group_index()
+    cost = np.stack([_minmax_cost(rk, fov)[fov] for rk in r.astype(np.float64)])
     groups = np.stack([group_of[world_bev_terrain(world_of(w.area), w.pose_xyyaw, demos.grid)[fov]]
                        for w in demos.windows])  # fmt: skip
     out: dict[str, dict[str, float]] = {}

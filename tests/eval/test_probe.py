@@ -87,7 +87,10 @@ def test_probe_cells_keeps_fov_cells_in_order():
 class _ConstTeacher:
     """Stands in for the ViT: every patch of an 4×5 grid carries (row, col)."""
 
-    def features(self, image_rgb, stride=14):
+    def input_size(self, height_px, width_px, *, scale=1.0, stride=14):
+        return 56, 70
+
+    def features(self, image_rgb, input_hw=None, stride=14):
         from creste_lab.labels.teacher import TeacherFeatures
 
         r, c = np.meshgrid(np.arange(4), np.arange(5), indexing="ij")
