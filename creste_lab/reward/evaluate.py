@@ -308,6 +308,7 @@ def cost_ranking(
     level_step: float = 0.25,
     pooled_cells: int = 200_000,
     seed: int = 0,
+    max_range_m: float | None = None,
 ) -> RankingReport:
     """Pairwise ranking agreement of the learned cost −r with the hidden operator cost over FOV cells.
 
@@ -322,9 +323,14 @@ def cost_ranking(
         level_step: width of a true-cost level, cost per metre.
         pooled_cells: subsample this many cells for the pooled score (seeded).
         seed: subsample seed.
+        max_range_m: score only FOV cells closer to the robot than this (e.g. the arc planner's 6 m reach, the part of
+            the cost map a plan reads); None: the whole FOV.
 
     Returns:
         A :class:`RankingReport`.
+
+    Raises:
+        ValueError: ``reward`` does not match the windows, or ``max_range_m`` leaves no FOV cell.
     """
     from creste_lab.reward.bev_inputs import world_bev_terrain
 
@@ -332,6 +338,11 @@ def cost_ranking(
     if r.shape != tuple(demos.cost.shape):
         raise ValueError(f"cost_ranking: reward {r.shape} must match the demos' cost {tuple(demos.cost.shape)}")
     fov = demos.spec.fov_mask()
+    if max_range_m is not None:
+        xy = demos.grid.cell_centres()
+        fov = fov & (np.hypot(xy[..., 0], xy[..., 1]) < max_range_m)
+        if not fov.any():
+            raise ValueError(f"cost_ranking: no FOV cell is closer than max_range_m={max_range_m}")
     conc = pairs = 0.0
     all_true, all_pred, all_group = [], [], []
     group_of = class_group_index()

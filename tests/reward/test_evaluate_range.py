@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from creste_lab.reward.evaluate import cost_by_range
+from creste_lab.reward.evaluate import cost_by_range, cost_ranking
 
 
 def test_cost_by_range_tells_range_from_terrain(street_demos, street_crop):
@@ -24,3 +24,18 @@ def test_cost_by_range_tells_range_from_terrain(street_demos, street_crop):
     assert rows and all(max(v for k, v in r.items() if k != "all") - r["paved"] > 0.2 for r in rows)
     with pytest.raises(ValueError, match="must match"):
         cost_by_range(torch.zeros(1, 2, 2), d, lambda _: street_crop)
+
+
+def test_cost_ranking_within_reach_scores_only_near_cells(street_demos, street_crop):
+    d = street_demos
+    xy = d.grid.cell_centres()
+    near = torch.from_numpy(np.hypot(xy[..., 0], xy[..., 1]) < 2.5)
+    c = d.cost.clone()
+    c[~torch.isfinite(c)] = 50.0
+    reward = torch.where(near, -c, c)  # right within 2.5 m, inverted beyond
+    full = cost_ranking(reward, d, lambda _: street_crop)
+    reach = cost_ranking(reward, d, lambda _: street_crop, max_range_m=2.5)
+    assert reach.within_frame == pytest.approx(1.0)
+    assert full.within_frame < 0.8 and reach.cells < full.cells
+    with pytest.raises(ValueError, match="no FOV cell"):
+        cost_ranking(reward, d, lambda _: street_crop, max_range_m=0.0)
