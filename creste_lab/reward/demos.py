@@ -320,7 +320,9 @@ class DemoSet:
     windows: tuple[DemoWindow, ...]
     """N windows."""
     features: Tensor
-    """(N, C, H, W) float32 structured BEV inputs (ground truth, :mod:`~creste_lab.reward.bev_inputs`)."""
+    """(N, C, H, W) structured BEV inputs (ground truth, :mod:`~creste_lab.reward.bev_inputs`, or the encoder's
+    ``y_bev``): float32, or float16 to halve the memory of large encoder sets (training and prediction cast each batch
+    to float32)."""
     expert_visits: Tensor
     """(N, H, W) float32 rasterised expert paths (not normalised)."""
     start_cells: Tensor
@@ -335,6 +337,8 @@ class DemoSet:
         H, W = self.spec.grid.shape
         if self.features.ndim != 4 or self.features.shape[0] != N or tuple(self.features.shape[2:]) != (H, W):
             raise ValueError(f"DemoSet.features: expected ({N}, C, {H}, {W}), got {tuple(self.features.shape)}")
+        if self.features.dtype not in (torch.float32, torch.float16):
+            raise ValueError(f"DemoSet.features: expected float32 or float16, got {self.features.dtype}")
         for name in ("expert_visits", "cost"):
             if tuple(getattr(self, name).shape) != (N, H, W):
                 raise ValueError(f"DemoSet.{name}: expected ({N}, {H}, {W}), got {tuple(getattr(self, name).shape)}")
@@ -501,11 +505,17 @@ def sequence_demo_set(root: str | Path, sequence: str, *, preset: str = "lab", f
     if not windows:
         raise ValueError(f"sequence_demo_set: no usable expert window in {root}/{sequence} at frames {starts}")
     make = features if features is not None else (lambda w: world_bev_features(gt.world, w.pose_xyyaw, spec.grid))
-    feats = torch.stack([torch.as_tensor(make(w), dtype=torch.float32) for w in windows])
+    feats = torch.stack([_feature_tensor(make(w)) for w in windows])
     visits = torch.stack([rasterise_path(w.xy_ego, spec.grid, weighting="binary") for w in windows])
     cost = torch.stack([torch.from_numpy(world_bev_cost(gt.world, w.pose_xyyaw, spec.grid)) for w in windows])
     return DemoSet(spec, tuple(windows), feats, visits, torch.tensor([w.start_cell for w in windows]),
                    torch.tensor([w.goal_cell for w in windows]), cost)  # fmt: skip
+
+
+def _feature_tensor(x) -> Tensor:
+    """A window's features as float16 when given so (a large encoder set), float32 otherwise."""
+    t = torch.as_tensor(x)
+    return t if t.dtype == torch.float16 else t.float()
 
 
 def concat_demo_sets(sets: Sequence[DemoSet]) -> DemoSet:

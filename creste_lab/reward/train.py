@@ -59,6 +59,7 @@ class TrainResult:
 
 
 def _encode(encoder: nn.Module | None, x: Tensor) -> Tensor:
+    x = x.float()  # inputs may be stored in half precision (large encoder sets); every network computes in fp32
     if encoder is None:
         return x
     with torch.no_grad():

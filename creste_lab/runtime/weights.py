@@ -128,7 +128,11 @@ def pack_export(src: str | Path, dst: str | Path, *, dtype: torch.dtype = torch.
 
 
 def encoder_window_features(pipeline, root: str | Path, sequence: str):
-    """``window → (C, H, W)`` reward input from the runtime's encoder on the window's first frame."""
+    """``window → (C, H, W)`` float16 reward input from the runtime's encoder on the window's first frame.
+
+    Half precision halves the memory of a large runtime set (5,000 windows of a 100-channel ``y_bev`` on the
+    64 × 128 reward grid: 8 GB instead of 16 GB); the reward casts each batch back to float32.
+    """
     from creste_lab.data.coda import CodaDataset
     from creste_lab.reward.bev_inputs import reward_input_from_bev
 
@@ -137,7 +141,7 @@ def encoder_window_features(pipeline, root: str | Path, sequence: str):
     def features(window) -> torch.Tensor:
         frame = ds.frame(sequence, int(window.frame))
         y = pipeline.perceive(*pipeline.preprocess(frame))
-        return reward_input_from_bev(y, pipeline.spec)[0].cpu()
+        return reward_input_from_bev(y, pipeline.spec)[0].cpu().half()
 
     return features
 

@@ -319,3 +319,15 @@ class TestResume:
                                    out_dir=tmp_path / "c")  # fmt: skip
         assert len(fresh.history) == 3 and len(again.history) == 3
         assert any(not torch.equal(a, b) for a, b in zip(again.model.state_dict().values(), fresh.model.state_dict().values()))
+
+
+def test_half_precision_features_train_and_predict_as_their_float32_copy(street_demos):
+    half = dataclasses.replace(street_demos, features=street_demos.features.half())
+    full = dataclasses.replace(street_demos, features=half.features.float())  # the same values in fp32
+    a = train_reward_model(half, FAST, TINY, generator=torch.Generator().manual_seed(0)).model
+    b = train_reward_model(full, FAST, TINY, generator=torch.Generator().manual_seed(0)).model
+    for (name, p), q in zip(a.state_dict().items(), b.state_dict().values()):
+        assert torch.equal(p, q), name
+    assert torch.equal(predict_reward(a, half.features), predict_reward(b, full.features))
+    with pytest.raises(ValueError, match="float32 or float16"):
+        dataclasses.replace(street_demos, features=street_demos.features.to(torch.float64))

@@ -307,3 +307,15 @@ def test_lab_weights_names_the_missing_part(monkeypatch, tmp_path):
         weights.lab_weights("reward")
     with pytest.raises(ValueError, match="part must be"):
         weights.lab_weights("decoder")
+
+
+def test_encoder_windows_are_half_precision_copies_of_the_runtime_reward_input(pipe):
+    from creste_lab.reward.demos import sequence_demo_set
+    from creste_lab.runtime.weights import encoder_window_features
+
+    d = sequence_demo_set(sample_root(), SAMPLE_SEQUENCE, frames=[0, 10],
+                          features=encoder_window_features(pipe, sample_root(), SAMPLE_SEQUENCE))  # fmt: skip
+    assert d.features.dtype == torch.float16 and d.features.shape[0] == len(d.windows) == 2
+    frame = CodaDataset(sample_root()).frame(SAMPLE_SEQUENCE, 10)
+    x = reward_input_from_bev(pipe.perceive(*pipe.preprocess(frame)), pipe.spec)[0]
+    torch.testing.assert_close(d.features[1].float(), x, atol=2e-3 * float(x.abs().max()) + 1e-3, rtol=1e-3)
