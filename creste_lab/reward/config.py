@@ -208,7 +208,6 @@ class IrlConfig:
     """Training epochs (paper: 25 for Phase I, 50 for Phase III)."""
     batch_size: int = 8
     """Samples per step (reference 10)."""
-
     def __post_init__(self) -> None:
         if not 0.0 < self.discount < 1.0:
             raise ValueError(f"IrlConfig.discount must be in (0, 1), got {self.discount}")
@@ -226,6 +225,28 @@ class IrlConfig:
         for name in ("maxent_weight", "cf_rank_weight", "cf_rank_between_weight", "cf_rank_margin", "grad_penalty_weight", "smooth_weight", "lr", "weight_decay"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"IrlConfig.{name} must be >= 0, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    """Reward distillation (:mod:`~creste_lab.reward.distill`): regress a reward on one input onto a teacher reward
+    on another, cell by cell over the FOV."""
+
+    epochs: int = 4
+    """Passes over the windows (4 take about 3.5 min for 3,000 lab windows on one core)."""
+    lr: float = 1e-3
+    """AdamW learning rate."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay."""
+    lr_gamma: float = 0.8
+    """Exponential LR decay per epoch."""
+    batch_size: int = 8
+    """Windows per step."""
+
+    def __post_init__(self) -> None:
+        if self.epochs < 0 or self.batch_size < 1 or not self.lr > 0 or self.weight_decay < 0 or not 0 < self.lr_gamma <= 1:
+            raise ValueError(f"DistillConfig: need epochs >= 0, batch_size >= 1, lr > 0, weight_decay >= 0 and "
+                             f"lr_gamma in (0, 1], got {self}")  # fmt: skip
 
 
 @dataclass(frozen=True)

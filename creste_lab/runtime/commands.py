@@ -121,14 +121,20 @@ def train_runtime_weights(
     rounds: int | None = None,
     seed: int = 0,
     quick: bool | None = None,
+    method: Literal["irl", "distill"] = "irl",
+    teacher: Path | None = None,
+    teacher_nocf: Path | None = None,
     install: bool = False,
     progress: bool = True,
 ) -> None:
     """Reproduce the shipped lab weights' reward half: train the runtime reward on an encoder's output.
 
     The encoder half is ``creste-lab train-encoder`` (see ``creste_lab/weights/lab/provenance.json``
-    for the exact commands); this trains Phase I and Phases II–III on the encoder's ``y_bev`` of every
-    sequence in ``data`` and, with ``--install``, packs encoder + rewards into ``creste_lab/weights/lab``.
+    for the exact commands); this trains the rewards on the encoder's ``y_bev`` of every sequence in ``data``
+    and, with ``--install``, packs encoder + rewards into ``creste_lab/weights/lab``. ``--method irl`` (the paper)
+    runs Phase I and Phases II–III on the encoder's output; ``--method distill`` fits ``reward/`` and
+    ``reward_nocf/`` to the ground-truth-BEV rewards ``--teacher`` and ``--teacher-nocf`` on the same windows
+    (``docs/reward.md``: on the lab encoder IRL prices range, distillation prices terrain).
 
     Args:
         out: output folder.
@@ -139,6 +145,10 @@ def train_runtime_weights(
         rounds: Phase II–III rounds (default: the preset's).
         seed: seed.
         quick: quick settings (default: follow ``CRESTE_LAB_FAST``).
+        method: ``"irl"`` (counterfactual IRL on the encoder's output) or ``"distill"``.
+        teacher: with ``distill``, the reward trained on the ground-truth BEV that ``reward/`` learns from
+            (default: the shipped ``reward_gt``).
+        teacher_nocf: with ``distill``, the one ``reward_nocf/`` learns from (default: the shipped ``reward_gt_nocf``).
         install: copy the result (encoder in fp16) into the package's ``weights/lab``.
         progress: progress bars.
     """
@@ -146,12 +156,25 @@ def train_runtime_weights(
 
     from creste_lab.data.coda import CodaDataset
     from creste_lab.data.samples import sample_root
-    from creste_lab.runtime.weights import WEIGHTS_ROOT, lab_weights, pack_export, train_runtime_reward, update_lab_hashes
+    from creste_lab.runtime.weights import (
+        WEIGHTS_ROOT,
+        distill_runtime_reward,
+        lab_weights,
+        pack_export,
+        train_runtime_reward,
+        update_lab_hashes,
+    )
 
     enc = encoder or lab_weights("encoder")
     pairs = [(r, s) for r in (data or [sample_root()]) for s in CodaDataset(r).sequences()]
     held = [(r, s) for r in (heldout or []) for s in CodaDataset(r).sequences()]
-    rep = train_runtime_reward(enc, pairs, out, every=every, seed=seed, quick=quick, rounds=rounds, heldout=held, progress=progress)
+    if method == "distill":
+        teachers = {"reward": teacher or lab_weights("reward_gt"), "reward_nocf": teacher_nocf or lab_weights("reward_gt_nocf")}
+        rep = distill_runtime_reward(enc, pairs, out, teachers, every=every, seed=seed, heldout=held, progress=progress)
+    elif method == "irl":
+        rep = train_runtime_reward(enc, pairs, out, every=every, seed=seed, quick=quick, rounds=rounds, heldout=held, progress=progress)
+    else:
+        raise ValueError(f"--method must be 'irl' or 'distill', got {method!r}")
     print(json.dumps(rep, indent=1))
     if install:
         dst = WEIGHTS_ROOT / "lab"

@@ -17,6 +17,9 @@ Layout (``creste_lab/weights/lab/``, installed with the package):
 :func:`train_runtime_reward` is the reward half of the recipe: expert windows of generated sequences
 whose inputs are the *encoder's* structured BEV of each window's first frame (what the robot perceives,
 not the ground truth), then the active-learning loop with the simulated operator.
+:func:`distill_runtime_reward` is the alternative the measurements favour on the lab encoder: the same windows, with
+the reward network fitted to a reward already learned by counterfactual IRL on the structured ground-truth BEV
+(:mod:`creste_lab.reward.distill`).
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ from creste_lab.encoder.export import load_safetensors
 from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
 
 __all__ = ["WEIGHTS_ROOT", "lab_weights", "lab_weight_hashes", "update_lab_hashes", "pack_export", "encoder_window_features",
-           "train_runtime_reward", "score_rewards"]
+           "train_runtime_reward", "distill_runtime_reward", "score_rewards"]
 
 log = logging.getLogger(__name__)
 
@@ -196,6 +199,62 @@ def train_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str 
     return report
 
 
+def distill_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str | Path, str]], out_dir: str | Path,
+                           teachers: dict[str, str | Path], *, preset: str = "lab", every: int = 2, seed: int = 0,
+                           config=None, heldout: Sequence[tuple[str | Path, str]] = (), progress: bool = True) -> dict:  # fmt: skip
+    """Distil teacher rewards (trained on the structured ground-truth BEV) into rewards on the encoder's output.
+
+    Every window of ``sequences`` is seen twice: through the encoder (the student's input, what the runtime
+    perceives) and through the sequence's ground-truth structured BEV (the teacher's input). Each teacher's reward
+    of the window, standardised over the FOV, is the student's regression target (:func:`~creste_lab.reward.distill.distill_reward`).
+
+    Args:
+        encoder_dir: an encoder export (the one the runtime will run).
+        sequences: ``(root, sequence)`` generated sequences (with ``sim_gt``) to train on.
+        out_dir: writes one checkpoint folder per teacher (``out_dir / name``) and ``report.json``.
+        teachers: ``{name: reward checkpoint folder}`` trained on the ground-truth BEV (e.g. ``{"reward":
+            lab_weights("reward_gt"), "reward_nocf": lab_weights("reward_gt_nocf")}``).
+        preset: reward preset (grid, demonstrations and the student's widths).
+        every: a window starts at every ``every``-th frame.
+        seed: seed of initialisation and shuffling.
+        config: a :class:`~creste_lab.reward.config.DistillConfig` (default: its defaults).
+        heldout: ``(root, sequence)`` pairs scored after training (:func:`score_rewards`), the teachers beside.
+        progress: tqdm bars.
+
+    Returns:
+        The report (also written to ``report.json``).
+    """
+    from creste_lab.reward.config import DistillConfig, get_reward_preset
+    from creste_lab.reward.demos import concat_demo_sets, sequence_demo_set
+    from creste_lab.reward.distill import distill_reward
+    from creste_lab.reward.train import load_checkpoint, predict_reward, save_checkpoint
+
+    out = Path(out_dir)
+    cfg = config or DistillConfig()
+    pipe = CrestePipeline.from_exports(encoder_dir, None, RuntimeConfig(precision="fp32"))
+    student, _ = _encoder_demos(pipe, sequences, preset, every)
+    teacher_in = concat_demo_sets([sequence_demo_set(r, s, preset=preset, every=every) for r, s in sequences])
+    if [w.frame for w in teacher_in.windows] != [w.frame for w in student.windows]:
+        raise RuntimeError("distill_runtime_reward: the encoder's and the ground truth's windows differ")
+    log.info("distilling %s into %d encoder windows (%d channels)", list(teachers), len(student), student.features.shape[1])
+    enc_rec = json.loads((Path(encoder_dir) / "contract.json").read_text())
+    report: dict = {"windows": len(student), "method": "distilled", "config": dataclasses.asdict(cfg)}
+    for k, (name, tdir) in enumerate(teachers.items()):
+        target = predict_reward(load_checkpoint(Path(tdir)), teacher_in.features)
+        res = distill_reward(student, target, get_reward_preset(preset).msfcn, cfg,
+                             generator=torch.Generator().manual_seed(seed + k), progress=progress)  # fmt: skip
+        extra = {"input": "encoder y_bev", "encoder_outputs": enc_rec["contract"]["outputs"]["y_bev"], "preset": preset,
+                 "method": "distilled", "teacher": str(tdir), "teacher_sha256": file_sha256(Path(tdir) / "reward.safetensors"),
+                 "distill": dataclasses.asdict(cfg), "seed": seed + k, "sequences": [f"{r}:{s}" for r, s in sequences]}  # fmt: skip
+        save_checkpoint(res.model, out / name, extra=extra)
+        report[f"history_{name}"] = res.history
+    if heldout:
+        report.update(score_rewards(encoder_dir, {n: out / n for n in teachers}, heldout, out / "heldout_annotations",
+                                    preset=preset, every=every, seed=seed, teachers=teachers))  # fmt: skip
+    atomic_save_json(out / "report.json", report)
+    return report
+
+
 def _encoder_demos(pipe, pairs, preset: str, every: int):
     """Windows of ``(root, sequence)`` pairs with encoder features; windows keyed to their sequence's world crop."""
     from creste_lab.reward.demos import concat_demo_sets, sequence_demo_set
@@ -212,11 +271,18 @@ def _encoder_demos(pipe, pairs, preset: str, every: int):
 
 
 def score_rewards(encoder_dir: str | Path, rewards: dict[str, str | Path], pairs: Sequence[tuple[str | Path, str]],
-                  store_dir: str | Path, *, preset: str = "lab", every: int = 2, seed: int = 0) -> dict:  # fmt: skip
+                  store_dir: str | Path, *, preset: str = "lab", every: int = 2, seed: int = 0,
+                  teachers: dict[str, str | Path] | None = None) -> dict:  # fmt: skip
     """Held-out metrics of reward checkpoints on the encoder's output, with counterfactuals to rank.
 
     Every held-out window gets counterfactual candidates labelled by the simulated operator (stored in
-    ``store_dir``, never trained on), so the report has the ranking accuracy besides expert match and regret.
+    ``store_dir``, never trained on), so the report has the ranking accuracy besides expert match and regret, and
+    the cost ranking of FOV cells (:func:`~creste_lab.reward.evaluate.cost_ranking`: ``cost_within_frame``, and
+    ``cost_within_6m`` for the arc planner's reach).
+
+    Args:
+        teachers: reward checkpoints on the ground-truth BEV, scored on the same windows' ground truth
+            (``heldout_teacher_{name}``), for comparison.
 
     Returns:
         ``{f"heldout_{name}": metrics}``.
@@ -224,7 +290,7 @@ def score_rewards(encoder_dir: str | Path, rewards: dict[str, str | Path], pairs
     from creste_lab.reward.active import annotate_windows
     from creste_lab.reward.annotations import AnnotationStore
     from creste_lab.reward.config import get_reward_preset
-    from creste_lab.reward.evaluate import evaluate_reward
+    from creste_lab.reward.evaluate import cost_ranking, evaluate_reward
     from creste_lab.reward.train import load_checkpoint, predict_reward
 
     cfg = get_reward_preset(preset)
@@ -233,10 +299,22 @@ def score_rewards(encoder_dir: str | Path, rewards: dict[str, str | Path], pairs
     annotate_windows(test, np.arange(len(test)), cfg, store, np.random.default_rng([seed, 99]), world_of=worlds.__getitem__)
     anns = store.load_many([test.key(k) for k in range(len(test))])
     ann_list = [anns.get(test.key(k)) for k in range(len(test))]
+    runs = [(f"heldout_{n}", p, test) for n, p in rewards.items()]
+    if teachers:
+        from creste_lab.reward.demos import concat_demo_sets, sequence_demo_set
+
+        gt = concat_demo_sets([sequence_demo_set(r, s, preset=preset, every=every) for r, s in pairs])
+        if [w.frame for w in gt.windows] != [w.frame for w in test.windows]:
+            raise RuntimeError("score_rewards: the encoder's and the ground truth's windows differ")
+        gt = dataclasses.replace(gt, windows=test.windows)  # the same windows, keyed to their worlds as ``test``
+        runs += [(f"heldout_teacher_{n}", p, gt) for n, p in teachers.items()]
     out = {}
-    for name, path in rewards.items():
-        m = evaluate_reward(predict_reward(load_checkpoint(Path(path)), test.features), test, cfg.irl, worlds.__getitem__, annotations=ann_list)
-        out[f"heldout_{name}"] = {k: (float(v) if np.isfinite(v) else None) for k, v in dataclasses.asdict(m).items()}
+    for key, path, d in runs:
+        r = predict_reward(load_checkpoint(Path(path)), d.features)
+        m = dataclasses.asdict(evaluate_reward(r, d, cfg.irl, worlds.__getitem__, annotations=ann_list))
+        m["cost_within_frame"] = cost_ranking(r, d, worlds.__getitem__).within_frame
+        m["cost_within_6m"] = cost_ranking(r, d, worlds.__getitem__, max_range_m=6.0).within_frame
+        out[key] = {k: (float(v) if np.isfinite(v) else None) for k, v in m.items()}
     return out
 
 

@@ -319,3 +319,20 @@ def test_encoder_windows_are_half_precision_copies_of_the_runtime_reward_input(p
     frame = CodaDataset(sample_root()).frame(SAMPLE_SEQUENCE, 10)
     x = reward_input_from_bev(pipe.perceive(*pipe.preprocess(frame)), pipe.spec)[0]
     torch.testing.assert_close(d.features[1].float(), x, atol=2e-3 * float(x.abs().max()) + 1e-3, rtol=1e-3)
+
+
+def test_distilled_runtime_reward_reads_the_encoders_output(exports, tmp_path):
+    from creste_lab.reward.config import DistillConfig
+    from creste_lab.runtime.weights import distill_runtime_reward, lab_weights
+
+    teachers = {"reward": lab_weights("reward_gt"), "reward_nocf": lab_weights("reward_gt_nocf")}
+    rep = distill_runtime_reward(exports[0], [(sample_root(), SAMPLE_SEQUENCE)], tmp_path, teachers, every=20,
+                                 config=DistillConfig(epochs=2, batch_size=2), progress=False)  # fmt: skip
+    assert rep["method"] == "distilled" and rep["windows"] >= 3 and len(rep["history_reward"]) == 2
+    rec = json.loads((tmp_path / "reward" / "reward.json").read_text())
+    assert rec["extra"]["method"] == "distilled" and rec["extra"]["teacher"] == str(teachers["reward"])
+    assert rec["cost_calibration"][1] > rec["cost_calibration"][0]
+    pipe = CrestePipeline.from_exports(exports[0], tmp_path / "reward", RuntimeConfig(precision="fp32"))
+    frame = CodaDataset(sample_root()).frame(SAMPLE_SEQUENCE, 0)
+    r = pipe.reward(pipe.perceive(*pipe.preprocess(frame)))
+    assert r.shape == pipe.spec.grid.shape and np.isfinite(r).all()
