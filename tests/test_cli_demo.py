@@ -20,7 +20,9 @@ def test_demo_runs_the_whole_chain(tmp_path):
     assert s["data.frames"] >= 60 and s["data.route_length_m"] > 30
     assert s["data.lidar_camera_median_rel_depth_error"] < 0.01
     assert s["labels.keyframes"] >= 1 and s["labels.dense_depth_absrel_vs_truth"] < 0.1
-    assert s["encoder.depth_absrel"] < 0.5  # the shipped encoder, not an untrained one (≈ 9)
+    # the shipped encoder, not an untrained one (≈ 9); 0.63–0.67 for the shipped LiDAR-lift encoder, whose predicted depth
+    # only places the features of pixels without a LiDAR return (0.31 for the previous, depth-lift encoder)
+    assert s["encoder.depth_absrel"] < 1.0
     assert s["reward.windows"] >= 5 and s["reward.bad_counterfactuals"] >= 1
     assert s["runtime.frames"] == 12 and s["runtime.rate_hz"] > 0
     assert s["mission.creste.perceptions"] >= 5 and s["mission.creste.distance_m"] > 5
