@@ -121,7 +121,7 @@ def train_runtime_weights(
     rounds: int | None = None,
     seed: int = 0,
     quick: bool | None = None,
-    method: Literal["irl", "distill"] = "irl",
+    method: Literal["irl", "distill"] = "distill",
     teacher: Path | None = None,
     teacher_nocf: Path | None = None,
     install: bool = False,
@@ -145,7 +145,7 @@ def train_runtime_weights(
         rounds: Phase II–III rounds (default: the preset's).
         seed: seed.
         quick: quick settings (default: follow ``CRESTE_LAB_FAST``).
-        method: ``"irl"`` (counterfactual IRL on the encoder's output) or ``"distill"``.
+        method: ``"distill"`` (the shipped weights' recipe) or ``"irl"`` (counterfactual IRL on the encoder's output).
         teacher: with ``distill``, the reward trained on the ground-truth BEV that ``reward/`` learns from
             (default: the shipped ``reward_gt``).
         teacher_nocf: with ``distill``, the one ``reward_nocf/`` learns from (default: the shipped ``reward_gt_nocf``).
