@@ -208,6 +208,7 @@ class IrlConfig:
     """Training epochs (paper: 25 for Phase I, 50 for Phase III)."""
     batch_size: int = 8
     """Samples per step (reference 10)."""
+
     def __post_init__(self) -> None:
         if not 0.0 < self.discount < 1.0:
             raise ValueError(f"IrlConfig.discount must be in (0, 1), got {self.discount}")

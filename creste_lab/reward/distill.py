@@ -1,8 +1,8 @@
 """Reward distillation: a reward on the runtime's input, regressed onto a reward learned on a richer one.
 
 CREStE learns its reward by IRL on the perceptual encoder's ``y_bev``. Where that input is weak — a lab encoder whose
-features tell a cell's range better than its terrain — IRL on it explains the expert by range (``docs/reward.md``,
-"Distilling the reward into the encoder's features"). Distillation splits the two jobs: the reward is learned by
+features tell a cell's range better than its terrain — IRL on it explains the expert by range (``docs/reward.md`` §7,
+"The reward on the encoder's features"). Distillation splits the two jobs: the reward is learned by
 counterfactual IRL on a structured BEV that shows terrain (the embedded world's ground truth, or, on one's own
 data, the label set's accumulated BEV), then a second network that reads the runtime's input is fitted to reproduce
 it window by window. The target of a window is the teacher's reward standardised over the window's FOV cells (mean

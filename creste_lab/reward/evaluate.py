@@ -234,6 +234,7 @@ CLASS_GROUPS: dict[str, tuple[Terrain, ...]] = {
 """Terrain groups of the per-class-pair ranking, in the operator's order of preference (cost per metre:
 paved 1, grass 2.5, dirt 3, then the lethal road, curbs and obstacles)."""
 
+
 def class_group_index() -> np.ndarray:
     """(256,) int64 terrain class value → index into ``list(CLASS_GROUPS)`` (-1 for a class of no group)."""
     group_of = np.full(256, -1, np.int64)

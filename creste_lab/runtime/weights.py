@@ -225,17 +225,14 @@ def distill_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[st
         The report (also written to ``report.json``).
     """
     from creste_lab.reward.config import DistillConfig, get_reward_preset
-    from creste_lab.reward.demos import concat_demo_sets, sequence_demo_set
     from creste_lab.reward.distill import distill_reward
     from creste_lab.reward.train import load_checkpoint, predict_reward, save_checkpoint
 
     out = Path(out_dir)
     cfg = config or DistillConfig()
     pipe = CrestePipeline.from_exports(encoder_dir, None, RuntimeConfig(precision="fp32"))
-    student, _ = _encoder_demos(pipe, sequences, preset, every)
-    teacher_in = concat_demo_sets([sequence_demo_set(r, s, preset=preset, every=every) for r, s in sequences])
-    if [w.frame for w in teacher_in.windows] != [w.frame for w in student.windows]:
-        raise RuntimeError("distill_runtime_reward: the encoder's and the ground truth's windows differ")
+    student, worlds = _encoder_demos(pipe, sequences, preset, every)
+    teacher_in = _ground_truth_twin(student, worlds)
     log.info("distilling %s into %d encoder windows (%d channels)", list(teachers), len(student), student.features.shape[1])
     enc_rec = json.loads((Path(encoder_dir) / "contract.json").read_text())
     report: dict = {"windows": len(student), "method": "distilled", "config": dataclasses.asdict(cfg)}
@@ -270,6 +267,14 @@ def _encoder_demos(pipe, pairs, preset: str, every: int):
     return concat_demo_sets(sets), worlds
 
 
+def _ground_truth_twin(demos, worlds: dict[str, object]):
+    """The same windows with their world crop's ground-truth structured BEV as features (a teacher's input)."""
+    from creste_lab.reward.bev_inputs import world_bev_features
+
+    feats = [torch.as_tensor(world_bev_features(worlds[w.area], w.pose_xyyaw, demos.grid)).float() for w in demos.windows]
+    return dataclasses.replace(demos, features=torch.stack(feats))
+
+
 def score_rewards(encoder_dir: str | Path, rewards: dict[str, str | Path], pairs: Sequence[tuple[str | Path, str]],
                   store_dir: str | Path, *, preset: str = "lab", every: int = 2, seed: int = 0,
                   teachers: dict[str, str | Path] | None = None) -> dict:  # fmt: skip
@@ -301,12 +306,7 @@ def score_rewards(encoder_dir: str | Path, rewards: dict[str, str | Path], pairs
     ann_list = [anns.get(test.key(k)) for k in range(len(test))]
     runs = [(f"heldout_{n}", p, test) for n, p in rewards.items()]
     if teachers:
-        from creste_lab.reward.demos import concat_demo_sets, sequence_demo_set
-
-        gt = concat_demo_sets([sequence_demo_set(r, s, preset=preset, every=every) for r, s in pairs])
-        if [w.frame for w in gt.windows] != [w.frame for w in test.windows]:
-            raise RuntimeError("score_rewards: the encoder's and the ground truth's windows differ")
-        gt = dataclasses.replace(gt, windows=test.windows)  # the same windows, keyed to their worlds as ``test``
+        gt = _ground_truth_twin(test, worlds)
         runs += [(f"heldout_teacher_{n}", p, gt) for n, p in teachers.items()]
     out = {}
     for key, path, d in runs:
