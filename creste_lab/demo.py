@@ -264,7 +264,8 @@ def _runtime_stage(root: Path, seq: str, encoder_dir: Path, reward_dir: Path, ou
     g = pipe.spec.grid
     fig, ax = plt.subplots(figsize=(7, 4))
     ext = (-g.y_max_m, -g.y_min_m, g.x_min_m, g.x_max_m)
-    ax.imshow(o["cost"], cmap="magma", vmin=0, vmax=1, extent=ext)
+    im = ax.imshow(o["cost"], cmap="magma", vmin=0, vmax=1, extent=ext)
+    fig.colorbar(im, ax=ax, label="cost the arcs are scored on (0–1, no unit)")
     ax.contour(o["lethal"], levels=[0.5], colors="c", extent=(ext[0], ext[1], ext[3], ext[2]), linewidths=0.8)
     if int(o["arc_index"]) >= 0:
         xy = pipe.arcs.xy_m[int(o["arc_index"])]
