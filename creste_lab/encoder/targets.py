@@ -199,7 +199,7 @@ class GroundTruthLabels(_Base):
         self._cache: dict[tuple[str, int], EncoderSample] = {}
 
     def _world(self, seq: str):
-        from creste_lab.sim.groundtruth import load_ground_truth
+        from creste_lab.data.groundtruth import load_ground_truth
 
         if seq not in self._gt:
             try:
@@ -213,8 +213,8 @@ class GroundTruthLabels(_Base):
         key = (sequence, frame)
         if key in self._cache:
             return self._cache[key]
-        from creste_lab.sim.groundtruth import bev_layer
-        from creste_lab.sim.scene import DYNAMIC_CLASSES
+        from creste_lab.data.groundtruth import bev_layer
+        from creste_lab.data.classes import DYNAMIC_CLASSES
 
         gt = self._world(sequence)
         fr = self.ds.frame(sequence, frame)

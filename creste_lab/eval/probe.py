@@ -232,7 +232,7 @@ def _sequence_cells(root, sequence: str, spec, maps, *, every: int, desc: str, p
 
     from creste_lab.data.coda import CodaDataset
     from creste_lab.reward.bev_inputs import world_bev_terrain
-    from creste_lab.sim.groundtruth import load_ground_truth
+    from creste_lab.data.groundtruth import load_ground_truth
 
     ds = CodaDataset(root)
     world = load_ground_truth(root, sequence).world

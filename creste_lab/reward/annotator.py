@@ -26,7 +26,7 @@ from creste_lab.reward.counterfactuals import CandidateSet
 from creste_lab.reward.demos import ego_to_world
 from creste_lab.reward.evaluate import CLASS_GROUPS
 from creste_lab.sim.expert import path_true_cost, resample_polyline
-from creste_lab.sim.scene import Terrain
+from creste_lab.data.classes import Terrain
 
 __all__ = ["Decision", "SimulatedAnnotator"]
 
@@ -54,7 +54,7 @@ class SimulatedAnnotator:
 
     def __init__(self, world, config: AnnotatorConfig | None = None) -> None:
         """Args:
-        world: a :class:`~creste_lab.sim.scene.World` or ``WorldCrop`` (``grid``, ``terrain``, ``cost``, ``sample``).
+        world: ground-truth rasters, the world or a ``WorldCrop`` (``grid``, ``terrain``, ``cost``, ``sample``).
         config: thresholds.
         """
         self.world = world

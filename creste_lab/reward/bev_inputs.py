@@ -6,7 +6,7 @@ laid out like the encoder's ``y_bev = [static | dynamic | elevation]``:
 ==========  ========================================================================================
 channels    content
 ==========  ========================================================================================
-0 … 13      one-hot static class (:class:`~creste_lab.sim.scene.Terrain` ``UNKNOWN`` … ``PARKED_CAR``):
+0 … 13      one-hot static class (:class:`~creste_lab.data.classes.Terrain` ``UNKNOWN`` … ``PARKED_CAR``):
             1 where any world cell of that class lies inside the reward cell (a max-pooled one-hot,
             as the reference max-pools its class logits, reference §4.1)
 14          dynamic occupancy (pedestrians, cars); the static raster has none, so 0 unless given
@@ -31,8 +31,8 @@ from torch import Tensor
 
 from creste_lab.geometry import BevGrid, rot_z, se3
 from creste_lab.reward.config import RewardGridSpec
-from creste_lab.sim.groundtruth import ego_to_world_xy
-from creste_lab.sim.scene import DYNAMIC_CLASSES, Terrain
+from creste_lab.data.groundtruth import ego_to_world_xy
+from creste_lab.data.classes import DYNAMIC_CLASSES, Terrain
 
 __all__ = [
     "STATIC_CLASSES",
@@ -88,7 +88,7 @@ def world_bev_features(
     """The ground-truth structured BEV around a pose, on the reward grid (see the module table).
 
     Args:
-        world: a :class:`~creste_lab.sim.scene.World` (or a ``WorldCrop``): ``grid``, ``terrain``,
+        world: the world (or a ``WorldCrop``, :class:`~creste_lab.data.groundtruth.RasterLayers`): ``grid``, ``terrain``,
             ``ground_m``, ``height_m`` and ``sample`` are read.
         pose_xyyaw: (3,) robot pose ``(x_m, y_m, yaw_rad)`` in the world frame.
         grid: the reward grid (:attr:`RewardGridSpec.grid`).

@@ -487,7 +487,7 @@ def sequence_demo_set(root: str | Path, sequence: str, *, preset: str = "lab", f
     from creste_lab.config import get_preset
     from creste_lab.data.coda import CodaDataset
     from creste_lab.reward.config import get_reward_preset, reward_grid
-    from creste_lab.sim.groundtruth import load_ground_truth
+    from creste_lab.data.groundtruth import load_ground_truth
 
     ds = CodaDataset(root)
     gt = load_ground_truth(root, sequence)

@@ -35,7 +35,7 @@ from creste_lab.reward.demos import DemoSet, _densify, ego_to_world, path_cells
 from creste_lab.reward.irl import solve_policy
 from creste_lab.reward.mdp import greedy_path
 from creste_lab.sim.expert import hausdorff_m, path_true_cost
-from creste_lab.sim.scene import Terrain
+from creste_lab.data.classes import Terrain
 
 __all__ = [
     "RewardReport",

@@ -80,7 +80,7 @@ def run(
         if len(seqs) == 1:  # a generated sequence's planned route, else the recorded drive
             expert = Path(root) / "sim_gt" / seqs[0] / "expert.npz"
             if expert.is_file():
-                from creste_lab.sim.groundtruth import load_ground_truth
+                from creste_lab.data.groundtruth import load_ground_truth
 
                 guidance = PathGuidance(load_ground_truth(root, seqs[0]).expert_xy_m)
             else:

@@ -255,7 +255,7 @@ def distill_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[st
 def _encoder_demos(pipe, pairs, preset: str, every: int):
     """Windows of ``(root, sequence)`` pairs with encoder features; windows keyed to their sequence's world crop."""
     from creste_lab.reward.demos import concat_demo_sets, sequence_demo_set
-    from creste_lab.sim.groundtruth import load_ground_truth
+    from creste_lab.data.groundtruth import load_ground_truth
 
     worlds: dict[str, object] = {}
     sets = []

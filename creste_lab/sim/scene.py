@@ -10,39 +10,15 @@ raster at render time.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import IntEnum
 
 import numpy as np
 
+from creste_lab.data.classes import DYNAMIC_CLASSES, Terrain
+from creste_lab.data.groundtruth import sample_layer
 from creste_lab.geo import GeoFrame
 from creste_lab.geometry import RasterGrid
 
 __all__ = ["Terrain", "AreaStyle", "StaticObject", "AgentBox", "World", "DYNAMIC_CLASSES"]
-
-
-class Terrain(IntEnum):
-    """Terrain / object class of a world cell (uint8 in rasters)."""
-
-    UNKNOWN = 0
-    ROAD = 1
-    SIDEWALK = 2
-    FOOTWAY = 3
-    CROSSWALK = 4
-    GRASS = 5
-    DIRT = 6
-    BUILDING = 7
-    CURB = 8
-    RAMP = 9
-    POLE = 10
-    TREE = 11
-    BENCH = 12
-    PARKED_CAR = 13
-    PEDESTRIAN = 14
-    CAR = 15
-
-
-DYNAMIC_CLASSES = (Terrain.PEDESTRIAN, Terrain.CAR)
-"""Classes that move (they appear only in per-frame ground truth, never in the static raster)."""
 
 
 @dataclass(frozen=True)
@@ -155,8 +131,4 @@ class World:
 
     def sample(self, layer: str, xy_m: np.ndarray, fill: float = np.nan) -> np.ndarray:
         """Nearest-cell lookup of a layer at (..., 2) world points; ``fill`` outside the raster."""
-        arr = getattr(self, layer)
-        ij, inside = self.grid.world_to_index(xy_m)
-        out = np.full(ij.shape[:-1] + arr.shape[2:], fill, dtype=np.result_type(arr.dtype, np.asarray(fill).dtype))
-        out[inside] = arr[ij[inside][:, 0], ij[inside][:, 1]]
-        return out
+        return sample_layer(self.grid, getattr(self, layer), xy_m, fill)

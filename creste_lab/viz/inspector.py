@@ -163,7 +163,7 @@ class Inspector:
         self.background = background
         self.gt = None
         if (self.root / "sim_gt" / self.sequence / "world.npz").is_file():
-            from creste_lab.sim.groundtruth import load_ground_truth
+            from creste_lab.data.groundtruth import load_ground_truth
 
             self.gt = load_ground_truth(self.root, self.sequence)
         self.layers: dict[str, BevLayer] = {}
@@ -223,7 +223,7 @@ class Inspector:
         return xy[: max(n, 1)]
 
     def _terrain_layer(self, frame: int) -> tuple[np.ndarray, BevGrid]:
-        from creste_lab.sim.groundtruth import bev_layer
+        from creste_lab.data.groundtruth import bev_layer
 
         terr = bev_layer(self.gt.world, "terrain", self.T_world_lidar(frame), self.grid, fill=0).astype(np.uint8)
         return terrain_to_rgb(terr), self.grid

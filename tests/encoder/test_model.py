@@ -164,7 +164,7 @@ class TestTargetsAndExport:
         top = s.elevation[1][torch.isfinite(s.elevation[1])]
         assert float(top.max()) <= ELEVATION_TOP_M and (s.elevation[1] >= s.elevation[0]).all()
         # the sparse LiDAR depth agrees with the true camera depth where both exist
-        from creste_lab.sim.groundtruth import load_ground_truth
+        from creste_lab.data.groundtruth import load_ground_truth
 
         true = torch.from_numpy(load_ground_truth(sample_root(), "0").frame(10)["camera_depth_mm"].astype(np.float32) / 1000)
         m = (s.depth_m[0] > 0) & (true > 0)

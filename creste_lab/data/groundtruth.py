@@ -1,7 +1,11 @@
-"""Ground truth in the ego BEV: world layers resampled onto a :class:`~creste_lab.geometry.BevGrid`.
+"""Optional ground truth of a sequence: its maps beside the sensors, and their resampling into the ego BEV.
 
-These are the embedded world's true maps seen from the robot — what label generation and the encoder
-are evaluated against, and what reward learning trains on before an encoder exists.
+A generated sequence keeps the embedded world's true rasters around its route and the expert's path in
+``sim_gt/{sequence}/`` (written by ``creste-lab sim generate``). They are what label generation and the encoder are
+evaluated against, what reward learning trains on before an encoder exists, and what the simulated operator
+labels counterfactuals by. A recorded sequence has no such folder (:func:`has_ground_truth`), and every stage runs
+without it; only evaluation against the truth needs it. Any source of maps with a ``grid`` and a ``sample`` lookup
+(:class:`RasterLayers`: the world itself, or a crop read from disk) works with :func:`bev_layer`.
 """
 
 from __future__ import annotations
@@ -10,14 +14,33 @@ import numpy as np
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 from creste_lab.data.npz import load_npz
 from creste_lab.geometry import BevGrid, RasterGrid
-from creste_lab.sim.scene import World
 
-__all__ = ["WorldCrop", "SequenceGroundTruth", "load_ground_truth", "bev_layer", "ego_to_world_xy", "world_to_ego_xy"]
+__all__ = ["RasterLayers", "WorldCrop", "SequenceGroundTruth", "has_ground_truth", "load_ground_truth", "sample_layer",
+           "bev_layer", "ego_to_world_xy", "world_to_ego_xy"]
 
 _LAYERS = ("terrain", "instance", "ground_m", "height_m", "overhang_lo_m", "overhang_hi_m", "cost")
+
+
+class RasterLayers(Protocol):
+    """Aligned world-frame rasters with a nearest-cell lookup: the embedded world, or a :class:`WorldCrop`."""
+
+    grid: RasterGrid
+
+    def sample(self, layer: str, xy_m: np.ndarray, fill: float = np.nan) -> np.ndarray:
+        """Values of ``layer`` (``"terrain"``, ``"cost"``, ``"ground_m"`` …) at (..., 2) world points."""
+        ...
+
+
+def sample_layer(grid: RasterGrid, arr: np.ndarray, xy_m: np.ndarray, fill: float = np.nan) -> np.ndarray:
+    """Nearest-cell lookup of a raster (``(ny, nx, ...)`` on ``grid``) at (..., 2) world points; ``fill`` outside."""
+    ij, inside = grid.world_to_index(xy_m)
+    out = np.full(ij.shape[:-1] + arr.shape[2:], fill, dtype=np.result_type(arr.dtype, np.asarray(fill).dtype))
+    out[inside] = arr[ij[inside][:, 0], ij[inside][:, 1]]
+    return out
 
 
 @dataclass(frozen=True)
@@ -43,7 +66,7 @@ class WorldCrop:
 
     def sample(self, layer: str, xy_m: np.ndarray, fill: float = np.nan) -> np.ndarray:
         """Nearest-cell lookup at (..., 2) world points; ``fill`` outside the crop."""
-        return World.sample(self, layer, xy_m, fill)  # same lookup as the full world
+        return sample_layer(self.grid, getattr(self, layer), xy_m, fill)
 
 
 @dataclass(frozen=True)
@@ -64,6 +87,11 @@ class SequenceGroundTruth:
         """Per-frame ground truth: camera depth (mm), camera class/instance, LiDAR per-point class/instance."""
         return load_npz(self.root / "sim_gt" / self.sequence / "frames" / f"{frame}.npz",
                         required=("camera_depth_mm", "camera_terrain", "camera_instance", "lidar_terrain", "lidar_instance"))  # fmt: skip
+
+
+def has_ground_truth(root: str | Path, sequence: str) -> bool:
+    """Whether a sequence carries ground truth (``sim_gt/{sequence}/world.npz``): generated ones do, recorded ones not."""
+    return (Path(root) / "sim_gt" / str(sequence) / "world.npz").is_file()
 
 
 def load_ground_truth(root: str | Path, sequence: str) -> SequenceGroundTruth:
@@ -95,12 +123,12 @@ def world_to_ego_xy(T_world_ego: np.ndarray, xy_world: np.ndarray) -> np.ndarray
     return np.stack([d @ R[:, 0], d @ R[:, 1]], -1)
 
 
-def bev_layer(world: World | WorldCrop, layer: str, T_world_ego: np.ndarray, grid: BevGrid, *, fill: float = 0, reduce: str = "centre") -> np.ndarray:
+def bev_layer(world: RasterLayers, layer: str, T_world_ego: np.ndarray, grid: BevGrid, *, fill: float = 0, reduce: str = "centre") -> np.ndarray:
     """Resample a world layer onto the ego BEV grid.
 
     Args:
         world: the world, or a sequence's :class:`WorldCrop`.
-        layer: a raster field of :class:`World` (``"terrain"``, ``"cost"``, ``"ground_m"`` …).
+        layer: a raster field (``"terrain"``, ``"cost"``, ``"ground_m"`` …).
         T_world_ego: 4×4 pose of the ego frame (only x, y, yaw are used).
         grid: the BEV grid.
         fill: value outside the world raster.
