@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from creste_lab.polyline import polyline_length_m
+
 __all__ = ["DemoResult", "mission_reading", "run_demo"]
 
 log = logging.getLogger(__name__)
@@ -63,9 +65,15 @@ def _data_stage(root: Path, seq: str, k: int, out: Path, figs: dict, summary: di
 
     from creste_lab.config import get_preset
     from creste_lab.data.coda import CodaDataset
-    from creste_lab.geometry import project_lidar_to_image
     from creste_lab.data.groundtruth import bev_layer, load_ground_truth, world_to_ego_xy
-    from creste_lab.viz.mpl import plot_bev_path, plot_bev_terrain, plot_image_with_lidar, plot_world_map, terrain_legend
+    from creste_lab.geometry import project_lidar_to_image
+    from creste_lab.viz.mpl import (
+        plot_bev_path,
+        plot_bev_terrain,
+        plot_image_with_lidar,
+        plot_world_map,
+        terrain_legend,
+    )
 
     ds = CodaDataset(root)
     f = ds.frame(seq, k)
@@ -106,7 +114,7 @@ def _data_stage(root: Path, seq: str, k: int, out: Path, figs: dict, summary: di
     figs["bev_route"] = _save(fig, out / "bev_route.png")
     summary.update({
         "data.frames": float(len(ds.frames(seq))),
-        "data.route_length_m": float(np.linalg.norm(np.diff(gt.expert_xy_m, axis=0), axis=1).sum()),
+        "data.route_length_m": polyline_length_m(gt.expert_xy_m),
         "data.driven_m": traj.length_m(),
         "data.lidar_points": float(len(f.points_lidar)),
         "data.lidar_camera_median_rel_depth_error": rel_err,
@@ -116,9 +124,9 @@ def _data_stage(root: Path, seq: str, k: int, out: Path, figs: dict, summary: di
 def _labels_stage(root: Path, seq: str, out: Path, n_keyframes: int, figs: dict, summary: dict) -> Path:
     import matplotlib.pyplot as plt
 
+    from creste_lab.data.groundtruth import load_ground_truth
     from creste_lab.data.npz import load_npz
     from creste_lab.labels.writer import LabelLayout, write_labels
-    from creste_lab.data.groundtruth import load_ground_truth
 
     lab_dir = write_labels(root, preset="lab", out=out / "labels", sequences=[seq], limit=n_keyframes, progress=False)
     layout = LabelLayout(Path(lab_dir))
@@ -186,6 +194,7 @@ def _reward_stage(root: Path, seq: str, encoder_dir: Path, reward_dirs: dict[str
                   figs: dict, summary: dict) -> None:  # fmt: skip
     import matplotlib.pyplot as plt
 
+    from creste_lab.data.groundtruth import load_ground_truth
     from creste_lab.reward.annotations import AnnotationStore
     from creste_lab.reward.config import get_reward_preset
     from creste_lab.reward.demos import sequence_demo_set
@@ -193,7 +202,6 @@ def _reward_stage(root: Path, seq: str, encoder_dir: Path, reward_dirs: dict[str
     from creste_lab.reward.train import load_checkpoint, predict_reward
     from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
     from creste_lab.runtime.weights import encoder_window_features, train_runtime_reward
-    from creste_lab.data.groundtruth import load_ground_truth
 
     every = 8 if quick else 4
     rep = train_runtime_reward(encoder_dir, [(root, seq)], out / "reward", every=every, quick=True, progress=False)
@@ -241,12 +249,11 @@ def _runtime_stage(root: Path, seq: str, encoder_dir: Path, reward_dir: Path, ou
 
     import matplotlib.pyplot as plt
 
+    from creste_lab.data.groundtruth import load_ground_truth
     from creste_lab.data.npz import load_npz
     from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
     from creste_lab.runtime.runner import PathGuidance, run_stream
     from creste_lab.runtime.sources import coda_frames
-
-    from creste_lab.data.groundtruth import load_ground_truth
 
     pipe = CrestePipeline.from_exports(encoder_dir, reward_dir, RuntimeConfig(precision="auto"))
     # The carrot follows the drive's planned route (the sample records only its first metres of it).

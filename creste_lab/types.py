@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from creste_lab.geometry import se3_inverse
+from creste_lab.polyline import polyline_length_m
 
 __all__ = ["Calibration", "GpsFix", "SensorFrame", "Trajectory", "check_array"]
 
@@ -189,7 +190,7 @@ class Trajectory:
 
     def length_m(self) -> float:
         """Horizontal path length."""
-        return float(np.linalg.norm(np.diff(self.xyz_m[:, :2], axis=0), axis=1).sum())
+        return polyline_length_m(self.xyz_m[:, :2])
 
     def window(self, start: int, count: int) -> Trajectory:
         """``count`` poses from ``start``; indices past the end are clamped to the last pose (as the reference)."""

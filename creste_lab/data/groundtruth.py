@@ -10,11 +10,11 @@ without it; only evaluation against the truth needs it. Any source of maps with 
 
 from __future__ import annotations
 
-import numpy as np
-
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
+
+import numpy as np
 
 from creste_lab.data.npz import load_npz
 from creste_lab.geometry import BevGrid, RasterGrid

@@ -37,7 +37,8 @@ from scipy import ndimage
 
 from creste_lab.geometry import BevGrid
 from creste_lab.planning.navigator import CostMap, CostSource
-from creste_lab.sim.agents import AgentSet, _arc
+from creste_lab.polyline import arc_length_m
+from creste_lab.sim.agents import AgentSet
 from creste_lab.sim.cost import lethal_mask
 from creste_lab.sim.scene import AgentBox, Terrain, World
 
@@ -146,7 +147,7 @@ class AgentObstacles:
         self._cache_t: float = math.nan
         self._index_of = {t.instance_id: i for i, t in enumerate(self.tracks)}
         self._cache: dict[int, AgentBox] = {}
-        self._s_vert = [_arc(t.route_xy_m) for t in self.tracks]  # per-route arc lengths, computed once
+        self._s_vert = [arc_length_m(t.route_xy_m) for t in self.tracks]  # per-route arc lengths, computed once
         self._speed = np.array([t.speed_mps for t in self.tracks], np.float64)
         self._size = np.array([max(t.length_m, t.width_m) for t in self.tracks], np.float64)
         self._last = np.full((len(self.tracks), 3), np.nan)  # (t, x, y) of each track's last evaluated box

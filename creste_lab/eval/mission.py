@@ -71,6 +71,7 @@ from scipy import ndimage
 from creste_lab.eval.costs import AgentObstacles, SimFrame, box_distance_m
 from creste_lab.planning.global_planner import WalkGraph, densify, route_local
 from creste_lab.planning.navigator import CostSource, Navigator, NavigatorConfig, NavObservation
+from creste_lab.polyline import arc_length_m, polyline_length_m
 from creste_lab.sim.cost import class_cost_lut, lethal_mask
 from creste_lab.sim.gps import gauss_markov_noise
 from creste_lab.sim.scene import Terrain, World
@@ -231,7 +232,7 @@ class Mission:
     @property
     def length_m(self) -> float:
         """Route length, metres."""
-        return float(np.linalg.norm(np.diff(self.route_xy_m, axis=0), axis=1).sum())
+        return polyline_length_m(self.route_xy_m)
 
 
 @dataclass(frozen=True)
@@ -336,7 +337,7 @@ class RouteProgress:
         xy = np.asarray(route_xy_m, np.float64)
         seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
         xy = np.concatenate([xy[:1], xy[1:][seg > 1e-9]])
-        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+        s = arc_length_m(xy)
         self.length_m = float(s[-1])
         self._s_vert, self._xy = s, xy
         self.stations = np.append(np.arange(0.0, self.length_m, step_m), self.length_m)

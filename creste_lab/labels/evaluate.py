@@ -11,12 +11,12 @@ from pathlib import Path
 
 import numpy as np
 
+from creste_lab.data.classes import DYNAMIC_CLASSES
 from creste_lab.data.coda import CodaDataset, read_scan
+from creste_lab.data.groundtruth import SequenceGroundTruth, bev_layer
 from creste_lab.geometry import transform_points
 from creste_lab.labels.depth import depth_errors
 from creste_lab.labels.instances import adjusted_rand_index, best_match_iou, mask_iou
-from creste_lab.data.groundtruth import SequenceGroundTruth, bev_layer
-from creste_lab.data.classes import DYNAMIC_CLASSES
 
 __all__ = ["ZodFrame", "evaluate_keyframe", "fit_linear_probe", "probe_iou", "zod_frames"]
 

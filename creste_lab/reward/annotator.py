@@ -9,7 +9,7 @@ A candidate is **bad** (a counterfactual) when any of these holds (``DESIGN.md``
   stretch with paving within ``paved_near_m`` of the stretch's middle: what the closed-loop operator takes over for.
 
 Paths are checked on samples every ``sample_spacing_m`` along the polyline (the cost integral is
-exact, :func:`~creste_lab.sim.expert.path_true_cost`). The annotator drives headless runs; a person's
+exact, :func:`~creste_lab.polyline.path_cost`). The annotator drives headless runs; a person's
 labels go into the same :class:`~creste_lab.reward.annotations.AnnotationStore`.
 """
 
@@ -20,13 +20,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from creste_lab.data.classes import Terrain
+from creste_lab.polyline import path_cost, resample_polyline
 from creste_lab.reward.annotations import BAD, GOOD, Annotation
 from creste_lab.reward.config import AnnotatorConfig
 from creste_lab.reward.counterfactuals import CandidateSet
 from creste_lab.reward.demos import ego_to_world
 from creste_lab.reward.evaluate import CLASS_GROUPS
-from creste_lab.sim.expert import path_true_cost, resample_polyline
-from creste_lab.data.classes import Terrain
 
 __all__ = ["Decision", "SimulatedAnnotator"]
 
@@ -80,8 +80,8 @@ class SimulatedAnnotator:
             reasons.append("road")
         if not np.all(np.isfinite(cost_at)):
             reasons.append("lethal")
-        cost = path_true_cost(self.world, path_xy)
-        expert_cost = path_true_cost(self.world, expert_xy)
+        cost = path_cost(self.world.grid, self.world.cost, path_xy)
+        expert_cost = path_cost(self.world.grid, self.world.cost, expert_xy)
         if "lethal" not in reasons and not math.isfinite(cost):
             reasons.append("lethal")
         if math.isfinite(cost) and math.isfinite(expert_cost) and cost > self.config.cost_ratio * expert_cost:

@@ -29,10 +29,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from creste_lab.data.classes import DYNAMIC_CLASSES, Terrain
+from creste_lab.data.groundtruth import ego_to_world_xy
 from creste_lab.geometry import BevGrid, rot_z, se3
 from creste_lab.reward.config import RewardGridSpec
-from creste_lab.data.groundtruth import ego_to_world_xy
-from creste_lab.data.classes import DYNAMIC_CLASSES, Terrain
 
 __all__ = [
     "STATIC_CLASSES",

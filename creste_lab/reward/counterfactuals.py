@@ -25,8 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.interpolate import make_interp_spline
 
+from creste_lab.polyline import arc_length_m, hausdorff_m
 from creste_lab.reward.config import CounterfactualConfig
-from creste_lab.sim.expert import hausdorff_m
 
 __all__ = ["CandidateSet", "paper_counterfactuals", "reference_counterfactuals", "generate_counterfactuals", "resample_n"]
 
@@ -48,14 +48,10 @@ class CandidateSet:
             raise ValueError(f"CandidateSet: expected expert (T, 2) and candidates (N, P, 2), got {e.shape}, {c.shape}")
 
 
-def _arc(xy: np.ndarray) -> np.ndarray:
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
-
-
 def resample_n(xy: np.ndarray, n: int) -> np.ndarray:
     """(n, 2) points equally spaced in arc length along a polyline (end points kept exactly)."""
     xy = np.asarray(xy, dtype=np.float64)
-    s = _arc(xy)
+    s = arc_length_m(xy)
     if s[-1] <= 0:
         return np.repeat(xy[:1], n, axis=0)
     t = np.linspace(0.0, s[-1], n)
@@ -70,7 +66,7 @@ def _prepare(expert_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"counterfactuals: expert path must be a finite (T >= 2, 2) array, got {xy.shape}")
     keep = np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-9])
     xy = xy[keep]
-    s = _arc(xy)
+    s = arc_length_m(xy)
     if len(xy) < 2 or s[-1] < 0.05:
         raise ValueError(f"counterfactuals: expert path is too short ({s[-1]:.3f} m) to perturb")
     return xy, s

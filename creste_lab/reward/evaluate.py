@@ -12,7 +12,7 @@
   reward), so longer paths and low-reward cells both cost.
 - **Between-candidate accuracy**: over pairs of two candidates of one window whose hidden cost per metre
   differs by more than 10 %, the fraction the learned mean cost per metre orders alike (the expert apart).
-- **True-cost regret**: ``path_true_cost(planned) − path_true_cost(expert)`` in the world's hidden
+- **True-cost regret**: ``path_cost(planned) − path_cost(expert)`` in the world's hidden
   cost units (cost/m × m); planned paths touching a lethal cell have infinite cost and are counted
   in ``lethal_rate`` instead of the regret mean. The planned path is a staircase of 0.2 m cells, so a
   perfect reward still pays a few per cent of length over the smooth expert.
@@ -28,14 +28,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from creste_lab.data.classes import Terrain
 from creste_lab.geometry import BevGrid
+from creste_lab.polyline import hausdorff_m, path_cost, polyline_length_m
 from creste_lab.reward.annotations import BAD, Annotation
 from creste_lab.reward.config import IrlConfig
 from creste_lab.reward.demos import DemoSet, _densify, ego_to_world, path_cells
 from creste_lab.reward.irl import solve_policy
 from creste_lab.reward.mdp import greedy_path
-from creste_lab.sim.expert import hausdorff_m, path_true_cost
-from creste_lab.data.classes import Terrain
 
 __all__ = [
     "RewardReport",
@@ -179,8 +179,8 @@ def _mean(integral: float, length: float) -> float:
 
 def _true_cost_per_m(world, pose_xyyaw: np.ndarray, xy_ego: np.ndarray) -> float:
     xy = ego_to_world(pose_xyyaw, xy_ego)
-    length = float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()) if len(xy) > 1 else 0.0
-    return _mean(path_true_cost(world, xy), length)
+    length = polyline_length_m(xy)
+    return _mean(path_cost(world.grid, world.cost, xy), length)
 
 
 def _ordered(cheaper: float, dearer: float) -> float:
@@ -449,8 +449,8 @@ def evaluate_reward(
     for p, w in zip(paths, demos.windows):
         haus.append(hausdorff_m(p, w.path_ego, resolution_m=0.05))
         world = world_of(w.area)
-        c_plan = path_true_cost(world, ego_to_world(w.pose_xyyaw, p))
-        c_exp = path_true_cost(world, ego_to_world(w.pose_xyyaw, w.path_ego))
+        c_plan = path_cost(world.grid, world.cost, ego_to_world(w.pose_xyyaw, p))
+        c_exp = path_cost(world.grid, world.cost, ego_to_world(w.pose_xyyaw, w.path_ego))
         if not math.isfinite(c_plan):
             lethal += 1
             continue

@@ -39,6 +39,7 @@ from tqdm.auto import tqdm
 
 from creste_lab.data.atomic import atomic_save_json, atomic_write, atomic_write_bytes, atomic_write_text
 from creste_lab.data.npz import npz_bytes
+from creste_lab.polyline import arc_length_m
 from creste_lab.runtime.pipeline import STAGES, CrestePipeline, FrameResult
 from creste_lab.runtime.sources import Skipped, SourceItem
 from creste_lab.types import SensorFrame
@@ -66,7 +67,7 @@ class PathGuidance:
         """Ego-frame carrot (2,) and the remaining path length from the robot, metres."""
         xy = np.asarray(self.xy_m, np.float64)
         p = T_world_lidar[:2, 3]
-        seg = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))]
+        seg = arc_length_m(xy)
         k = int(np.argmin(np.linalg.norm(xy - p, axis=1)))
         target_s = seg[k] + self.carrot_radius_m
         j = int(np.searchsorted(seg, target_s))

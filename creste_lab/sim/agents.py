@@ -26,6 +26,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from creste_lab.polyline import arc_length_m, polyline_length_m
 from creste_lab.sim.scene import AgentBox, Terrain, World
 
 __all__ = ["DEFAULT_ID_BASE", "DRIVABLE", "WALKABLE", "AgentSet", "AgentTrack", "keep_clear_of"]
@@ -141,7 +142,7 @@ class AgentTrack:
     @property
     def route_length_m(self) -> float:
         """Length of the route polyline, metres."""
-        return float(np.linalg.norm(np.diff(self.route_xy_m, axis=0), axis=1).sum())
+        return polyline_length_m(self.route_xy_m)
 
     @property
     def cycle_m(self) -> float:
@@ -156,7 +157,7 @@ class AgentTrack:
         ``s_vert``: the route's vertex arc lengths, if the caller keeps them (a tracker evaluating the
         same agents every tick), else they are computed.
         """
-        s_vert = _arc(self.route_xy_m) if s_vert is None else s_vert
+        s_vert = arc_length_m(self.route_xy_m) if s_vert is None else s_vert
         total = s_vert[-1]
         u = (self.phase_m + self.speed_mps * float(t_s)) % self.cycle_m
         backwards = self.mode == "pingpong" and u > total
@@ -207,10 +208,6 @@ class AgentTrack:
 # --------------------------------------------------------------------------------------------
 # Route construction
 # --------------------------------------------------------------------------------------------
-
-
-def _arc(xy: np.ndarray) -> np.ndarray:
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
 
 
 def _clean(xy: np.ndarray) -> np.ndarray:
@@ -273,7 +270,7 @@ def _sample(
     xy: np.ndarray, step_m: float, half_chord_m: float = 0.0, loop: bool = False
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Arc lengths (M,), points (M, 2) and headings (M, 2) every ``step_m`` along a polyline."""
-    s_vert = _arc(xy)
+    s_vert = arc_length_m(xy)
     s = np.append(np.arange(0.0, s_vert[-1], step_m), s_vert[-1])
     pts, tan = _route_pose(xy, s_vert, s, half_chord_m, loop)
     return s, pts, tan
@@ -321,7 +318,7 @@ def _longest_run(ok: np.ndarray) -> tuple[int, int]:
 
 def _cut(xy: np.ndarray, s0: float, s1: float) -> np.ndarray:
     """The part of a polyline between arc lengths ``s0 < s1``."""
-    s_vert = _arc(xy)
+    s_vert = arc_length_m(xy)
     inner = (s_vert > s0) & (s_vert < s1)
     ends = np.stack([[np.interp(s, s_vert, xy[:, 0]), np.interp(s, s_vert, xy[:, 1])] for s in (s0, s1)])
     return _clean(np.concatenate([ends[:1], xy[inner], ends[1:]], axis=0))
@@ -452,7 +449,7 @@ class AgentSet:
                     f"AgentSet.spawn: {num_pedestrians} pedestrians asked, but none of the {len(world.footways)} "
                     f"footways has a {min_route_m} m stretch on walkable cells"
                 )
-            weights = np.array([_arc(b)[-1] for b in usable])
+            weights = np.array([arc_length_m(b)[-1] for b in usable])
             for _ in range(num_pedestrians):
                 base = usable[int(rng.choice(len(usable), p=weights / weights.sum()))]
                 offset = float(rng.uniform(-pedestrian_offset_m, pedestrian_offset_m))
@@ -480,7 +477,7 @@ class AgentSet:
                     f"AgentSet.spawn: {num_cars} cars asked, but none of the {len(world.roads)} roads has a "
                     f"{min_route_m} m stretch where a {car_len:.1f} × {car_wid:.1f} m car stays on road/crosswalk cells"
                 )
-            weights = np.array([_arc(o[0][0])[-1] for o in usable_r])
+            weights = np.array([arc_length_m(o[0][0])[-1] for o in usable_r])
             choice = rng.choice(len(usable_r), size=num_cars, p=weights / weights.sum())
             for k in sorted({int(c) for c in choice}):
                 members = np.flatnonzero(choice == k)
@@ -490,7 +487,7 @@ class AgentSet:
                     # Lanes in turn; cars sharing a lane share the road's speed and are spread
                     # evenly over the cycle (in a loop they never meet).
                     route, mode = usable_r[k][j % len(usable_r[k])]
-                    cycle = _arc(route)[-1] * (2.0 if mode == "pingpong" else 1.0)
+                    cycle = arc_length_m(route)[-1] * (2.0 if mode == "pingpong" else 1.0)
                     per_lane = -(-len(members) // len(usable_r[k]))
                     phase = (shift + (j // len(usable_r[k])) / per_lane) % 1.0 * cycle
                     base_rgb = np.array(_CAR_PALETTE[int(rng.integers(len(_CAR_PALETTE)))])
@@ -544,7 +541,7 @@ def _car_routes(
         return []
 
     def fits(route: np.ndarray, loop: bool) -> bool:
-        if len(route) < 2 or not _arc(route)[-1] > 1e-9:  # an inward lane offset of a tiny closed road collapses
+        if len(route) < 2 or not arc_length_m(route)[-1] > 1e-9:  # an inward lane offset of a tiny closed road collapses
             return False
         _, pts, tan = _sample(route, step, half, loop=loop)
         return bool(_footprint_ok(world, pts, tan, car_len, car_wid, drive).all())
@@ -557,7 +554,7 @@ def _car_routes(
     both_lanes = lambda pts, tan: _footprint_ok(world, pts, tan, car_len, 2.0 * lane_m + car_wid, drive)
     centre = _valid_stretch(world, road, both_lanes, trim_m=0.5 * res, min_m=min_m, step_m=step)
     if centre is not None:
-        s_total = _arc(centre)[-1]
+        s_total = arc_length_m(centre)[-1]
         if s_total - 2.0 * (lane_m + half) >= min_m:
             loop = _car_loop(_cut(centre, lane_m + half, s_total - lane_m - half), lane_m)
             if fits(loop, True):

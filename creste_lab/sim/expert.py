@@ -11,9 +11,9 @@ computes and then turns into something a robot can drive:
    kept away from lethal and dearer cells), resampled by arc length.
 3. :func:`time_parametrise` — a trapezoidal speed profile gives timed (x, y, yaw) poses.
 
-:func:`sample_route` draws start/goal pairs on footways, and :func:`path_true_cost` /
-:func:`hausdorff_m` score any polyline against the hidden cost and against the expert (regret
-and expert-match metrics).
+:func:`sample_route` draws start/goal pairs on footways, and :func:`path_true_cost` scores any polyline
+against the hidden cost (the polyline measures themselves, :func:`~creste_lab.polyline.hausdorff_m` among
+them, are in :mod:`creste_lab.polyline`).
 
 Grid conventions are those of :class:`~creste_lab.geometry.RasterGrid`: arrays are ``[iy, ix]``,
 cells are ``ij = (iy, ix)``, and every metres ↔ cells conversion goes through the grid.
@@ -31,18 +31,15 @@ from scipy import ndimage
 from scipy.linalg import solveh_banded
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
-from scipy.spatial import cKDTree
 
 from creste_lab.geometry import RasterGrid
+from creste_lab.polyline import arc_length_m, as_polyline, drop_repeats, path_cost, polyline_length_m, resample_polyline
 from creste_lab.sim.scene import Terrain, World
 
 __all__ = [
     "ExpertPath",
-    "hausdorff_m",
     "path_true_cost",
     "plan_expert_path",
-    "polyline_length_m",
-    "resample_polyline",
     "sample_route",
     "smooth_path",
     "time_parametrise",
@@ -94,182 +91,12 @@ class ExpertPath:
         return self.xy_m[-1]
 
 
-# --------------------------------------------------------------------------------------------
-# Polyline helpers
-# --------------------------------------------------------------------------------------------
-
-
-def _as_polyline(xy: np.ndarray, name: str, *, min_points: int = 1) -> np.ndarray:
-    arr = np.asarray(xy, dtype=np.float64)
-    if arr.ndim != 2 or arr.shape[1] != 2:
-        raise ValueError(f"{name}: expected a (K, 2) polyline, got shape {arr.shape}")
-    if len(arr) < min_points:
-        raise ValueError(f"{name}: need at least {min_points} points, got {len(arr)}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name}: contains NaN or inf")
-    return arr
-
-
-def polyline_length_m(xy: np.ndarray) -> float:
-    """Total length of a (K, 2) polyline, metres.
-
-    Example:
-        >>> polyline_length_m(np.array([[0.0, 0.0], [3.0, 4.0], [3.0, 5.0]]))
-        6.0
-    """
-    xy = _as_polyline(xy, "polyline_length_m")
-    return float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum())
-
-
-def _dedup(xy: np.ndarray, tol_m: float = 1e-9) -> np.ndarray:
-    """Drop points that repeat their predecessor (keeps the last point exactly)."""
-    if len(xy) < 2:
-        return xy
-    keep = np.ones(len(xy), dtype=bool)
-    keep[1:] = np.linalg.norm(np.diff(xy, axis=0), axis=1) > tol_m
-    out = xy[keep]
-    out[-1] = xy[-1]
-    return out
-
-
-def _arc_length(xy: np.ndarray) -> np.ndarray:
-    """(K,) cumulative arc length along a polyline, starting at 0."""
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
-
-
-def resample_polyline(xy: np.ndarray, spacing_m: float) -> np.ndarray:
-    """Resample a polyline by arc length: points every ``spacing_m``, plus the exact end point.
-
-    Args:
-        xy: (K, 2) polyline, metres.
-        spacing_m: arc-length step, metres (> 0). The last step is the remainder (≤ spacing).
-
-    Returns:
-        (M, 2) points on the input polyline; ``out[0] == xy[0]`` and ``out[-1] == xy[-1]``.
-
-    Example:
-        >>> resample_polyline(np.array([[0.0, 0.0], [1.0, 0.0]]), 0.4)[:, 0].tolist()
-        [0.0, 0.4, 0.8, 1.0]
-    """
-    xy = _dedup(_as_polyline(xy, "resample_polyline"))
-    if not spacing_m > 0:
-        raise ValueError(f"resample_polyline: spacing_m must be > 0, got {spacing_m}")
-    if len(xy) < 2:
-        return xy.copy()
-    s = _arc_length(xy)
-    total = s[-1]
-    n = math.floor(total / spacing_m + 1e-9)
-    targets = np.arange(n + 1) * spacing_m
-    if total - targets[-1] > 1e-6 * spacing_m:
-        targets = np.append(targets, total)
-    else:
-        targets[-1] = total
-    out = np.stack([np.interp(targets, s, xy[:, 0]), np.interp(targets, s, xy[:, 1])], axis=-1)
-    out[0], out[-1] = xy[0], xy[-1]
-    return out
-
-
-# --------------------------------------------------------------------------------------------
-# Exact line integral of the cost raster
-# --------------------------------------------------------------------------------------------
-
-
-def _trace_cells(grid: RasterGrid, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Split every segment of a polyline at the raster's cell boundaries.
-
-    Returns ``(seg, ij, length_m, inside)`` for the M pieces of positive length: the segment each
-    piece belongs to (M,), its cell ``(iy, ix)`` (M, 2), its length (M,) and whether the cell lies
-    inside the raster (M,). Pieces of zero length (a segment grazing a cell corner) are dropped.
-    """
-    uv = grid.world_to_cell(xy)  # (K, 2) continuous (iy, ix)
-    p, d = uv[:-1], np.diff(uv, axis=0)
-    seg_len = np.linalg.norm(np.diff(xy, axis=0), axis=1)
-    n_seg = len(p)
-    segs = [np.arange(n_seg), np.arange(n_seg)]
-    ts = [np.zeros(n_seg), np.ones(n_seg)]
-    for axis in (0, 1):
-        lo = np.minimum(p[:, axis], p[:, axis] + d[:, axis])
-        hi = np.maximum(p[:, axis], p[:, axis] + d[:, axis])
-        first = np.floor(lo) + 1.0  # grid lines strictly inside (lo, hi)
-        count = np.maximum(0, np.ceil(hi) - first).astype(np.int64)
-        if count.sum() == 0:
-            continue
-        seg = np.repeat(np.arange(n_seg), count)
-        k = first[seg] + (np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count))
-        segs.append(seg)
-        ts.append((k - p[seg, axis]) / d[seg, axis])
-    seg_all = np.concatenate(segs)
-    t_all = np.clip(np.concatenate(ts), 0.0, 1.0)
-    order = np.lexsort((t_all, seg_all))
-    seg_all, t_all = seg_all[order], t_all[order]
-    same = seg_all[1:] == seg_all[:-1]
-    seg = seg_all[:-1][same]
-    t0, t1 = t_all[:-1][same], t_all[1:][same]
-    length = (t1 - t0) * seg_len[seg]
-    keep = length > 1e-9
-    seg, t0, t1, length = seg[keep], t0[keep], t1[keep], length[keep]
-    mid = p[seg] + 0.5 * (t0 + t1)[:, None] * d[seg]
-    ij = np.floor(mid).astype(np.int64)
-    inside = (ij[:, 0] >= 0) & (ij[:, 0] < grid.ny) & (ij[:, 1] >= 0) & (ij[:, 1] < grid.nx)
-    return seg, ij, length, inside
-
-
 def path_true_cost(world: World, xy: np.ndarray) -> float:
-    """Integrate the hidden cost along a polyline: Σ over the cells it crosses of cost × length inside.
+    """The hidden cost of a world-frame polyline: :func:`~creste_lab.polyline.path_cost` of ``world.cost``.
 
-    The integral is exact for the piecewise-constant raster (each segment is split at the cell
-    boundaries). On a grid path through cell centres it equals the planner's edge sum
-    (mean of the two cells' cost × step length), so expert and policy paths are scored alike.
-
-    Args:
-        world: the world whose :attr:`World.cost` (cost per metre) is integrated.
-        xy: (K, 2) world-frame polyline, metres. ``K = 1`` gives 0.
-
-    Returns:
-        The cost (cost units), or ``inf`` if any stretch of positive length lies on a lethal
-        (non-finite) cell or outside the raster.
-
-    Raises:
-        ValueError: if ``xy`` is not a finite (K, 2) array.
+    ``inf`` if any stretch lies on a lethal cell or leaves the raster.
     """
-    xy = _as_polyline(xy, "path_true_cost", min_points=1)
-    if len(xy) < 2:
-        return 0.0
-    _, ij, length, inside = _trace_cells(world.grid, xy)
-    if not np.all(inside):
-        return math.inf
-    c = world.cost[ij[:, 0], ij[:, 1]].astype(np.float64)
-    if not np.all(np.isfinite(c)):
-        return math.inf
-    return float(np.dot(c, length))
-
-
-def hausdorff_m(a: np.ndarray, b: np.ndarray, *, resolution_m: float = 0.02) -> float:
-    """Symmetric Hausdorff distance between two polylines (their continuous curves, not vertices).
-
-    Both curves are densified to ``resolution_m`` and compared with k-d trees, so the result is
-    within ``resolution_m`` of the exact value.
-
-    Args:
-        a: (Ka, 2) polyline, metres.
-        b: (Kb, 2) polyline, metres.
-        resolution_m: densification step.
-
-    Returns:
-        ``max(sup_{p∈a} d(p, b), sup_{q∈b} d(q, a))``, metres.
-
-    Example:
-        >>> round(hausdorff_m(np.array([[0.0, 0.0], [2.0, 0.0]]), np.array([[0.0, 1.0], [2.0, 1.0]])), 3)
-        1.0
-    """
-    a = _as_polyline(a, "hausdorff_m(a)")
-    b = _as_polyline(b, "hausdorff_m(b)")
-    if not resolution_m > 0:
-        raise ValueError(f"hausdorff_m: resolution_m must be > 0, got {resolution_m}")
-    da, db = resample_polyline(a, resolution_m), resample_polyline(b, resolution_m)
-    d_ab = cKDTree(db).query(da)[0].max()
-    d_ba = cKDTree(da).query(db)[0].max()
-    return float(max(d_ab, d_ba))
+    return path_cost(world.grid, world.cost, xy)
 
 
 # --------------------------------------------------------------------------------------------
@@ -679,7 +506,7 @@ def smooth_path(
         ValueError: on a malformed polyline or non-positive spacing / smoothing length, or if the
             input itself touches a lethal cell of ``world``.
     """
-    xy = _dedup(_as_polyline(xy, "smooth_path", min_points=1))
+    xy = drop_repeats(as_polyline(xy, "smooth_path", min_points=1))
     if not spacing_m > 0 or not smoothing_length_m > 0:
         raise ValueError(
             f"smooth_path: spacing_m and smoothing_length_m must be > 0, got {spacing_m}, {smoothing_length_m}"
@@ -775,13 +602,13 @@ def time_parametrise(
     Raises:
         ValueError: on a malformed or zero-length polyline or non-positive rates.
     """
-    pts = _dedup(_as_polyline(xy, "time_parametrise", min_points=2))
+    pts = drop_repeats(as_polyline(xy, "time_parametrise", min_points=2))
     if len(pts) < 2:
         raise ValueError("time_parametrise: the polyline has zero length")
     for name, v in (("speed_mps", speed_mps), ("rate_hz", rate_hz), ("accel_mps2", accel_mps2)):
         if not (v > 0 and math.isfinite(v)):
             raise ValueError(f"time_parametrise: {name} must be positive and finite, got {v}")
-    s_vert = _arc_length(pts)
+    s_vert = arc_length_m(pts)
     total = float(s_vert[-1])
     v_peak = min(speed_mps, math.sqrt(accel_mps2 * total))
     t_acc = v_peak / accel_mps2

@@ -16,6 +16,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from creste_lab.geometry import BevGrid
+from creste_lab.polyline import arc_length_m
 
 __all__ = ["ray_ground", "smooth_through", "CounterfactualDraft", "DrawingError", "append_trajectory", "save_drawn_counterfactual"]
 
@@ -54,13 +55,13 @@ def smooth_through(points_xy: np.ndarray, spacing_m: float = 0.2) -> np.ndarray:
     p = p[keep]
     if len(p) < 2:
         raise DrawingError("a path needs at least 2 distinct points")
-    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))]
+    s = arc_length_m(p)
     if len(p) == 2:
         q = np.linspace(0, s[-1], max(2, int(np.ceil(s[-1] / spacing_m)) + 1))
         return p[0] + (q / s[-1])[:, None] * (p[1] - p[0])
     spline = CubicSpline(s, p, bc_type="natural")
     dense = spline(np.linspace(0, s[-1], 20 * len(p) + 50))
-    ds = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))]
+    ds = arc_length_m(dense)
     q = np.linspace(0, ds[-1], max(2, int(np.ceil(ds[-1] / spacing_m)) + 1))
     return np.stack([np.interp(q, ds, dense[:, 0]), np.interp(q, ds, dense[:, 1])], -1)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from creste_lab.polyline import hausdorff_m
 from creste_lab.reward.config import CounterfactualConfig
 from creste_lab.reward.counterfactuals import (
     generate_counterfactuals,
@@ -12,7 +13,6 @@ from creste_lab.reward.counterfactuals import (
     reference_counterfactuals,
     resample_n,
 )
-from creste_lab.sim.expert import hausdorff_m
 
 STRAIGHT = np.stack([np.linspace(0.0, 5.0, 50), np.zeros(50)], -1)
 t = np.linspace(0.0, 1.5 * np.pi, 50)

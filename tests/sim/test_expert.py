@@ -15,13 +15,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from creste_lab.polyline import hausdorff_m, polyline_length_m, resample_polyline
 from creste_lab.sim.expert import (
     ExpertPath,
-    hausdorff_m,
     path_true_cost,
     plan_expert_path,
-    polyline_length_m,
-    resample_polyline,
     sample_route,
     smooth_path,
     time_parametrise,
