@@ -31,7 +31,7 @@ import torch
 
 from creste_lab.config import get_preset
 from creste_lab.reward.bev_inputs import reward_input_from_bev
-from creste_lab.reward.config import IrlConfig, get_reward_preset, reward_grid
+from creste_lab.reward.config import get_reward_preset, reward_grid
 from creste_lab.reward.irl import gradient_penalty, irl_visitation_loss, smoothness_penalty, solve_policy
 from creste_lab.reward.msfcn import MultiScaleFCN
 

@@ -31,10 +31,11 @@ import torch
 
 from creste_lab.config import get_preset
 from creste_lab.reward.active import phase1_irl, run_active_learning
+from creste_lab.reward.annotator import WorldAnnotator
 from creste_lab.reward.annotations import AnnotationStore
-from creste_lab.reward.commands import _heldout_annotations
+from creste_lab.commands.reward import _heldout_annotations
 from creste_lab.reward.config import get_reward_preset, reward_grid
-from creste_lab.reward.demos import build_demo_set, cached_world
+from creste_lab.sim.demos import build_demo_set, cached_world
 from creste_lab.reward.evaluate import cost_ranking, evaluate_reward, oracle_reward
 from creste_lab.reward.msfcn import MultiScaleFCN
 from creste_lab.reward.train import load_checkpoint, predict_reward, train_reward_model
@@ -152,7 +153,7 @@ def main() -> None:
             continue
         res = run_active_learning(train, cfg, AnnotationStore(work / "annotations"),
                                   generator=torch.Generator().manual_seed(seed), rng=np.random.default_rng(seed),
-                                  out_dir=work, progress=True)  # fmt: skip
+                                  out_dir=work, annotator=WorldAnnotator(cached_world, cfg.annotator), progress=True)  # fmt: skip
         minutes = (time.perf_counter() - t) / 60
         for name, model in (("phase1", res.phase1.model), ("phase3", res.final.model)):
             s = _score(predict_reward(model, held.features), held, cfg, anns)

@@ -42,10 +42,11 @@ from creste_lab.reward.active import (
     select_for_annotation,
 )
 from creste_lab.reward.annotations import BAD, AnnotationStore
-from creste_lab.reward.annotator import SimulatedAnnotator
+from creste_lab.reward.annotator import SimulatedAnnotator, WorldAnnotator
 from creste_lab.reward.bev_inputs import STATIC_CLASSES
 from creste_lab.reward.config import AnnotatorConfig, get_reward_preset, reward_grid
-from creste_lab.reward.demos import build_demo_set, cached_world, ego_to_world
+from creste_lab.reward.demos import ego_to_world
+from creste_lab.sim.demos import build_demo_set, cached_world
 from creste_lab.reward.evaluate import path_deviation, planned_paths
 from creste_lab.reward.train import load_checkpoint, predict_reward, train_reward_model
 from creste_lab.sim.areas import area_names
@@ -154,10 +155,11 @@ def main() -> None:
         dev = path_deviation(planned, train)
         store = AnnotationStore(args.store)
         chosen = select_for_annotation(dev, -1.0, args.select)
-        n = annotate_windows(train, chosen, cfg, store, np.random.default_rng(args.seed + 100))
+        n = annotate_windows(train, chosen, cfg, store, np.random.default_rng(args.seed + 100),
+                             annotator=WorldAnnotator(cached_world, cfg.annotator))
         print(f"{args.select} windows labelled ({n} new; {int((dev > 1.0).sum())} stray > 1 m)", flush=True)
         if args.policy_candidates:
-            n = annotate_policy_paths(train, chosen, planned, cfg, store)
+            n = annotate_policy_paths(train, chosen, planned, store, annotator=WorldAnnotator(cached_world, cfg.annotator))
             print(f"the Phase I planned path added to {n} annotations", flush=True)
     elif args.policy_candidates:
         ap.error("--policy-candidates needs --select")
@@ -170,7 +172,8 @@ def main() -> None:
         idx = np.array([k for k in range(len(train)) if train.key(k) in keys])
         cf = dataclasses.replace(cfg.counterfactuals, offset_per_m=args.offset_per_m)
         store = AnnotationStore(args.store)
-        annotate_windows(train, idx, dataclasses.replace(cfg, counterfactuals=cf), store, np.random.default_rng(args.seed))
+        annotate_windows(train, idx, dataclasses.replace(cfg, counterfactuals=cf), store, np.random.default_rng(args.seed),
+                         annotator=WorldAnnotator(cached_world, cfg.annotator))
     weights = dict(cfg.active.reason_weights) if args.reason_weights is None else \
         _reason_map(ap, "--reason-weights", args.reason_weights, float)
     if args.costly is not None:

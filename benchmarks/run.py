@@ -38,13 +38,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
-import dataclasses
 import json
 import statistics
 import time
 from collections.abc import Sequence
 
-import numpy as np
 import torch
 from timing import median_time_s
 
@@ -64,7 +62,7 @@ def _frame(preset: str):
         from creste_lab.data.samples import SAMPLE_SEQUENCE, sample_root
 
         return CodaDataset(sample_root()).frame(SAMPLE_SEQUENCE, 0)
-    from creste_lab.runtime.sources import live_frames
+    from creste_lab.sim.generate import live_frames
 
     return next(live_frames("kamppi", preset=preset, num_frames=1))
 

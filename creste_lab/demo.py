@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import io
-import json
 import logging
 import time
 from dataclasses import dataclass
@@ -295,7 +294,7 @@ def _mission_stage(root: Path, seq: str, pipe, out: Path, length_m: float, figs:
     from creste_lab.eval.mission import MissionConfig, RouteProgress, mission_from_route, run_mission
     from creste_lab.eval.plots import plot_mission_map
     from creste_lab.eval.sensor_geometry import LidarGeometryCost
-    from creste_lab.runtime.closed_loop import SensorLoopCost
+    from creste_lab.eval.closed_loop import SensorLoopCost
     from creste_lab.sim.generate import GenerateSpec, plan_drive
 
     ds = CodaDataset(root)

@@ -18,7 +18,7 @@ ground steps and columns, tracked agents), as the paper gives every method one a
   shared check's lethal mask. Without a checkpoint, :func:`evaluate` uses the shipped lab rewards trained
   on the ground-truth structured BEV (``--no-shipped-rewards``: their rows say "n/a");
 - ``creste_sensors`` (not in the default list): the whole deployed chain in the loop
-  (:class:`~creste_lab.runtime.closed_loop.SensorLoopCost`): the camera and LiDAR are rendered at the robot's
+  (:class:`~creste_lab.eval.closed_loop.SensorLoopCost`): the camera and LiDAR are rendered at the robot's
   pose every ``SensorChain.period_ticks`` ticks and go through the exported encoder and runtime reward
   (``runtime_encoder`` / ``runtime_reward``, default the shipped lab weights), with the shared check's lethal
   mask. It costs ~45 s of CPU per 60–120 m mission (perception at 2 Hz), ~9× a ``creste`` run.
@@ -182,8 +182,8 @@ class SensorChain:
     the faster)."""
 
     def source(self, world: World, grid: BevGrid, agents: AgentObstacles, sensor: SensorGeometryConfig) -> CostSource:
-        """A fresh :class:`~creste_lab.runtime.closed_loop.SensorLoopCost` with the shared LiDAR check's lethal mask."""
-        from creste_lab.runtime.closed_loop import SensorLoopCost
+        """A fresh :class:`~creste_lab.eval.closed_loop.SensorLoopCost` with the shared LiDAR check's lethal mask."""
+        from creste_lab.eval.closed_loop import SensorLoopCost
         from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
 
         pipe = CrestePipeline.from_exports(Path(self.encoder_dir), Path(self.reward_dir),

@@ -4,8 +4,10 @@
 - **Phase II** — roll the goal-directed policy out on every training window; windows whose planned
   path is farther than ``select_hausdorff_m`` (symmetric Hausdorff) from the expert are selected,
   farthest first, at most ``max_selected``; for each, counterfactual candidates are generated
-  (:mod:`~creste_lab.reward.counterfactuals`) and labelled (the simulated operator, or labels already
-  in the store, e.g. from a person), and saved in the :class:`~creste_lab.reward.annotations.AnnotationStore`.
+  (:mod:`~creste_lab.reward.counterfactuals`) and labelled by an
+  :class:`~creste_lab.reward.annotator.Annotator` (the simulated operator), or left to labels already in the
+  store (a person's, from the viewer; ``annotator=None``), and saved in the
+  :class:`~creste_lab.reward.annotations.AnnotationStore`.
 - **Phase III** — retrain r_φ **from scratch** (fresh Xavier init) with α > 0 (0.5) on the experts and
   every bad counterfactual in the store (paper: 50 epochs). Phases II–III repeat ``rounds`` times,
   each round selecting with the latest reward.
@@ -18,7 +20,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import logging
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,10 +29,10 @@ import torch
 from torch import Tensor, nn
 
 from creste_lab.reward.annotations import BAD, GOOD, AnnotationStore
-from creste_lab.reward.annotator import SimulatedAnnotator
+from creste_lab.reward.annotator import Annotator
 from creste_lab.reward.config import IrlConfig, RewardConfig
 from creste_lab.reward.counterfactuals import generate_counterfactuals
-from creste_lab.reward.demos import DemoSet, cached_world, ego_to_world, rasterise_path
+from creste_lab.reward.demos import DemoSet, rasterise_path
 from creste_lab.reward.evaluate import path_deviation, planned_paths
 from creste_lab.reward.train import TrainResult, predict_reward, train_reward_model
 
@@ -99,25 +101,32 @@ def annotate_windows(
     store: AnnotationStore,
     rng: np.random.Generator,
     *,
-    world_of: Callable[[str], object] = cached_world,
+    annotator: Annotator | None,
     overwrite: bool = False,
 ) -> int:
     """Generate and label counterfactuals for the windows at ``indices``; save them in the store.
 
-    Windows already in the store are kept (their labels may be a person's) unless ``overwrite``.
+    Windows already in the store are kept (their labels may be a person's) unless ``overwrite``. With
+    ``annotator=None`` nothing is labelled here: the selected windows without labels are logged, for a person to
+    label in the viewer (:class:`~creste_lab.viz.inspector.Inspector`), and Phase III uses what the store holds.
 
     Returns:
         Number of annotations written.
     """
-    written = 0
+    written = waiting = 0
     for k in np.asarray(indices, dtype=np.int64).tolist():
         w = demos.windows[k]
         if (w.sequence, w.frame) in store and not overwrite:
             continue
+        if annotator is None:
+            waiting += 1
+            continue
         cands = generate_counterfactuals(w.path_ego, rng, cfg.counterfactuals)
-        ann = SimulatedAnnotator(world_of(w.area), cfg.annotator).annotate(w.sequence, w.frame, w.pose_xyyaw, cands)
-        store.save(ann)
+        store.save(annotator.annotate(w, cands))
         written += 1
+    if waiting:
+        logger.info("annotate_windows: %d selected windows have no labels and no annotator; label them in the viewer "
+                    "(first: %s)", waiting, [demos.key(k) for k in np.asarray(indices)[:3].tolist()])  # fmt: skip
     return written
 
 
@@ -125,10 +134,9 @@ def annotate_policy_paths(
     demos: DemoSet,
     indices: np.ndarray,
     paths: list[np.ndarray],
-    cfg: RewardConfig,
     store: AnnotationStore,
     *,
-    world_of: Callable[[str], object] = cached_world,
+    annotator: Annotator,
 ) -> int:
     """Add the current policy's own path to the annotation of each window at ``indices`` (on-policy candidates).
 
@@ -136,8 +144,8 @@ def annotate_policy_paths(
     of the round): where the robot would go, which is what Phase II selected the window for. The simulated
     operator labels it against the expert like any candidate, so Phase III is told what is wrong with the
     robot's own choice, not only with random perturbations of the expert's (the paper's operator labels the
-    robot's deviations). Windows with no annotation, annotations by a person, and paths already in the
-    annotation are left alone.
+    robot's deviations). Windows with no annotation, annotations by someone other than ``annotator`` (a person),
+    and paths already in the annotation are left alone.
 
     Returns:
         Number of annotations extended.
@@ -149,10 +157,9 @@ def annotate_policy_paths(
         if (w.sequence, w.frame) not in store or len(path) < 2:
             continue
         ann = store.load(w.sequence, w.frame)
-        if ann.annotator != "simulated" or not ann.reasons or any(np.array_equal(path, t) for t in ann.trajectories):
+        if ann.annotator != annotator.name or not ann.reasons or any(np.array_equal(path, t) for t in ann.trajectories):
             continue
-        d = SimulatedAnnotator(world_of(w.area), cfg.annotator).judge(ego_to_world(w.pose_xyyaw, path),
-                                                                       ego_to_world(w.pose_xyyaw, ann.expert))  # fmt: skip
+        d = annotator.judge(w, path, ann.expert)
         store.save(dataclasses.replace(ann, trajectories=(*ann.trajectories, path),
                                        labels=np.append(ann.labels, BAD if d.bad else GOOD),
                                        reasons=(*ann.reasons, d.reasons)))  # fmt: skip
@@ -322,7 +329,7 @@ def run_active_learning(
     rng: np.random.Generator,
     encoder: nn.Module | None = None,
     out_dir: Path | None = None,
-    world_of: Callable[[str], object] = cached_world,
+    annotator: Annotator | None,
     progress: bool = False,
 ) -> ActiveResult:
     """Phases I, then ``cfg.active.rounds`` × (II, III).
@@ -335,7 +342,8 @@ def run_active_learning(
         rng: numpy randomness (counterfactual sampling).
         encoder: optional frozen encoder (eval mode, no grad).
         out_dir: checkpoints per phase under ``phase1/``, ``round{i}/`` (None: nothing written).
-        world_of: area → world for the simulated annotator.
+        annotator: labels Phase II's candidates (e.g. :class:`~creste_lab.reward.annotator.WorldAnnotator`, the
+            simulated operator); ``None``: only the labels already in ``store`` (a person's) are used.
         progress: tqdm bars.
 
     Returns:
@@ -352,9 +360,9 @@ def run_active_learning(
         paths, _ = planned_paths(reward, demos, cfg.irl)
         dev = path_deviation(paths, demos)
         idx = select_for_annotation(dev, a.select_hausdorff_m, a.max_selected)
-        n_new = annotate_windows(demos, idx, cfg, store, rng, world_of=world_of)
-        if a.policy_candidates:
-            n_pol = annotate_policy_paths(demos, idx, paths, cfg, store, world_of=world_of)
+        n_new = annotate_windows(demos, idx, cfg, store, rng, annotator=annotator)
+        if a.policy_candidates and annotator is not None:
+            n_pol = annotate_policy_paths(demos, idx, paths, store, annotator=annotator)
             logger.info("round %d: the policy's own path added to %d annotations", i, n_pol)
         irl3 = dataclasses.replace(cfg.irl, alpha=a.phase3_alpha, epochs=a.phase3_epochs)
         cf = counterfactual_inputs(demos, store, cfg, irl=irl3)

@@ -11,12 +11,19 @@ A candidate is **bad** (a counterfactual) when any of these holds (``DESIGN.md``
 Paths are checked on samples every ``sample_spacing_m`` along the polyline (the cost integral is
 exact, :func:`~creste_lab.polyline.path_cost`). The annotator drives headless runs; a person's
 labels go into the same :class:`~creste_lab.reward.annotations.AnnotationStore`.
+
+It needs only ground-truth rasters (``terrain`` and ``cost``, :class:`~creste_lab.data.groundtruth.RasterLayers`):
+the embedded world, a generated sequence's crop, or a user's own surveyed map. Phase II takes any
+:class:`Annotator`; :class:`WorldAnnotator` is the simulated operator over windows from several areas or sequences,
+and ``None`` means that only labels already in the store (a person's, from the viewer) are used.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -25,10 +32,10 @@ from creste_lab.polyline import path_cost, resample_polyline
 from creste_lab.reward.annotations import BAD, GOOD, Annotation
 from creste_lab.reward.config import AnnotatorConfig
 from creste_lab.reward.counterfactuals import CandidateSet
-from creste_lab.reward.demos import ego_to_world
+from creste_lab.reward.demos import DemoWindow, ego_to_world
 from creste_lab.reward.evaluate import CLASS_GROUPS
 
-__all__ = ["Decision", "SimulatedAnnotator"]
+__all__ = ["Decision", "Annotator", "SimulatedAnnotator", "WorldAnnotator"]
 
 _UNPAVED = [int(c) for c in CLASS_GROUPS["grass"] + CLASS_GROUPS["dirt"]]
 _PAVED = [int(c) for c in CLASS_GROUPS["paved"]]
@@ -123,3 +130,45 @@ class SimulatedAnnotator:
             labels=np.asarray(labels), annotator="simulated", method=cands.method,
             pose_xyyaw=np.asarray(pose_xyyaw, dtype=np.float64), reasons=tuple(reasons),
         )  # fmt: skip
+
+
+class Annotator(Protocol):
+    """Who labels a window's counterfactual candidates in Phase II (:func:`~creste_lab.reward.active.annotate_windows`)."""
+
+    name: str
+    """The ``annotator`` recorded in the annotations it writes (e.g. ``"simulated"``)."""
+
+    def annotate(self, window: DemoWindow, cands: CandidateSet) -> Annotation:
+        """Labels of the expert (kept GOOD) and every candidate of ``cands`` (ego frame of ``window``)."""
+        ...
+
+    def judge(self, window: DemoWindow, path_ego: np.ndarray, expert_ego: np.ndarray) -> Decision:
+        """The verdict on one more path of ``window`` (e.g. the robot's own plan), ego frame."""
+        ...
+
+
+class WorldAnnotator:
+    """The simulated operator over windows of several areas or sequences: ``world_of(window.area)`` gives each
+    window's ground-truth rasters (the world, or a sequence's crop); an :class:`Annotator`."""
+
+    name = "simulated"
+
+    def __init__(self, world_of: Callable[[str], object], config: AnnotatorConfig | None = None) -> None:
+        """Args:
+        world_of: area name → ground-truth rasters (``grid``, ``terrain``, ``cost``, ``sample``).
+        config: thresholds.
+        """
+        self.world_of = world_of
+        self.config = config or AnnotatorConfig()
+
+    def _operator(self, window: DemoWindow) -> SimulatedAnnotator:
+        return SimulatedAnnotator(self.world_of(window.area), self.config)
+
+    def annotate(self, window: DemoWindow, cands: CandidateSet) -> Annotation:
+        """:meth:`SimulatedAnnotator.annotate` against the window's world."""
+        return self._operator(window).annotate(window.sequence, window.frame, window.pose_xyyaw, cands)
+
+    def judge(self, window: DemoWindow, path_ego: np.ndarray, expert_ego: np.ndarray) -> Decision:
+        """:meth:`SimulatedAnnotator.judge` of an ego-frame path against an ego-frame expert."""
+        pose = window.pose_xyyaw
+        return self._operator(window).judge(ego_to_world(pose, path_ego), ego_to_world(pose, expert_ego))

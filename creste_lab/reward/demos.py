@@ -1,14 +1,14 @@
-"""Expert demonstrations on the reward grid: windows of world expert drives, and their visitations.
+"""Expert demonstrations on the reward grid: windows of expert drives, and their visitations.
 
-Pipeline (no sensor rendering: only the world raster and expert paths are needed):
+Where the drives come from is not this module's business: a recorded sequence's own poses
+(:func:`sequence_demo_set`, the robot driven by its operator), or the embedded world's planned expert routes
+(``build_demo_set`` of the ``sim.demos`` module). Either way:
 
-1. :func:`expert_routes` samples footway routes in an area and drives the expert (optimal under the
-   hidden cost, smoothed, timed at 10 Hz) along each (:mod:`creste_lab.sim.expert`).
-2. :func:`select_windows` cuts 50-pose windows every 10 frames and filters them as the reference's
+1. :func:`select_windows` cuts 50-pose windows every 10 frames and filters them as the reference's
    ``build_splits.filter_by_poses`` (reference §1.4): enough poses left, the robot ends in front of
    where it started, start-to-end displacement ≥ ``min_distance_m``; the symmetric Hausdorff
    distance to the straight chord is kept as the window's *deviation* (curvature).
-3. Each window is expressed in the ego frame of its first pose (reference §1.5) and rasterised onto
+2. Each window is expressed in the ego frame of its first pose (reference §1.5) and rasterised onto
    the reward grid (:func:`rasterise_path`); the expert's goal is its last in-grid pose.
 
 Rasterisation: the polyline is densified to ``0.25`` cell and each sample is binned into its cell.
@@ -25,10 +25,8 @@ raises ``ValueError``.
 
 from __future__ import annotations
 
-import functools
 import logging
 import math
-import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,18 +39,12 @@ from torch import Tensor
 from creste_lab.geometry import BevGrid
 from creste_lab.reward.bev_inputs import world_bev_cost, world_bev_features
 from creste_lab.reward.config import DemoConfig, RewardGridSpec
-from creste_lab.sim.areas import get_area
-from creste_lab.sim.expert import plan_expert_path, sample_route, smooth_path, time_parametrise
-from creste_lab.sim.scene import World
-from creste_lab.sim.world import build_world
 
 __all__ = [
     "sequence_demo_set",
     "concat_demo_sets",
     "DemoWindow",
     "DemoSet",
-    "cached_world",
-    "expert_routes",
     "chord_hausdorff_m",
     "select_windows",
     "window_ego_xy",
@@ -60,63 +52,10 @@ __all__ = [
     "in_grid_prefix",
     "path_cells",
     "rasterise_path",
-    "build_demo_set",
     "balanced_resample",
 ]
 
 logger = logging.getLogger(__name__)
-
-
-def cached_world(area: str, resolution_m: float = 0.1, seed: int = 0) -> World:
-    """:func:`~creste_lab.sim.world.build_world`, cached per process on ``(area, resolution, seed)``."""
-    return _cached_world(str(area), float(resolution_m), int(seed))
-
-
-@functools.lru_cache(maxsize=8)
-def _cached_world(area: str, resolution_m: float, seed: int) -> World:
-    return build_world(get_area(area), resolution_m=resolution_m, seed=seed)
-
-
-def _stable_int(text: str) -> int:
-    return zlib.crc32(text.encode())
-
-
-@functools.lru_cache(maxsize=64)
-def _route(area: str, index: int, seed: int, length_m: tuple[float, float], speed_mps: float, rate_hz: float,
-           world_resolution_m: float) -> np.ndarray | None:  # fmt: skip
-    world = cached_world(area, world_resolution_m, seed)
-    rng = np.random.default_rng([seed, _stable_int(area), index])
-    try:
-        start, goal = sample_route(world, rng, length_m=length_m)
-        expert = plan_expert_path(world, start, goal)
-        xy = smooth_path(expert.xy_m, world=world)
-        _, poses = time_parametrise(xy, speed_mps=speed_mps, rate_hz=rate_hz)
-    except ValueError as e:
-        logger.info("route %s/%d skipped: %s", area, index, e)
-        return None
-    poses.setflags(write=False)
-    return poses
-
-
-def expert_routes(area: str, cfg: DemoConfig, *, seed: int = 0, world_resolution_m: float = 0.1) -> list[np.ndarray]:
-    """Timed expert drives along sampled footway routes of one area (cached per process).
-
-    Args:
-        area: area name (:data:`creste_lab.sim.areas.AREAS`).
-        cfg: route count, length range, speed and rate.
-        seed: world and route seed; route ``i`` uses ``rng([seed, crc32(area), i])``.
-        world_resolution_m: world raster cell size.
-
-    Returns:
-        ``cfg.routes_per_area`` or fewer (T_i, 3) read-only arrays of world poses ``(x, y, yaw)``
-        at ``cfg.rate_hz`` (routes that could not be sampled are skipped and logged).
-    """
-    out = []
-    for i in range(cfg.routes_per_area):
-        p = _route(area, i, seed, tuple(cfg.route_length_m), cfg.speed_mps, cfg.rate_hz, world_resolution_m)
-        if p is not None:
-            out.append(p)
-    return out
 
 
 def chord_hausdorff_m(xy: np.ndarray) -> float:
@@ -329,8 +268,9 @@ class DemoSet:
     """(N, 2) long (row, col) start states."""
     goal_cells: Tensor
     """(N, 2) long (row, col) goal states."""
-    cost: Tensor
-    """(N, H, W) float32 hidden operator cost on the grid (+inf lethal) — evaluation only, never trained on."""
+    cost: Tensor | None = None
+    """(N, H, W) float32 hidden operator cost on the grid (+inf lethal) — evaluation only, never trained on; None for
+    windows without ground truth (a recorded sequence)."""
 
     def __post_init__(self) -> None:
         N = len(self.windows)
@@ -340,7 +280,7 @@ class DemoSet:
         if self.features.dtype not in (torch.float32, torch.float16):
             raise ValueError(f"DemoSet.features: expected float32 or float16, got {self.features.dtype}")
         for name in ("expert_visits", "cost"):
-            if tuple(getattr(self, name).shape) != (N, H, W):
+            if getattr(self, name) is not None and tuple(getattr(self, name).shape) != (N, H, W):
                 raise ValueError(f"DemoSet.{name}: expected ({N}, {H}, {W}), got {tuple(getattr(self, name).shape)}")
         for name in ("start_cells", "goal_cells"):
             if tuple(getattr(self, name).shape) != (N, 2):
@@ -358,7 +298,15 @@ class DemoSet:
         """The windows at ``idx`` (a list of indices; repeats allowed)."""
         i = torch.as_tensor(list(idx), dtype=torch.long)
         return DemoSet(self.spec, tuple(self.windows[k] for k in i.tolist()), self.features[i],
-                       self.expert_visits[i], self.start_cells[i], self.goal_cells[i], self.cost[i])  # fmt: skip
+                       self.expert_visits[i], self.start_cells[i], self.goal_cells[i],
+                       None if self.cost is None else self.cost[i])  # fmt: skip
+
+    def require_cost(self, who: str) -> Tensor:
+        """The hidden cost, or a ``ValueError`` naming ``who`` when these windows have no ground truth."""
+        if self.cost is None:
+            raise ValueError(f"{who}: these windows have no hidden cost (their sequences have no ground truth, "
+                             "e.g. a recorded drive); score them on a generated sequence or the embedded world")
+        return self.cost
 
     def key(self, k: int) -> tuple[str, int]:
         """The (sequence, frame) key of window k."""
@@ -383,64 +331,6 @@ def make_window(sequence: str, area: str, poses: np.ndarray, start: int, deviati
         return None
     pose = np.array(poses[start], dtype=np.float64)
     return DemoWindow(sequence, int(start), area, pose, xy, n, s_cell, g_cell, float(deviation_m))
-
-
-def build_demo_set(
-    areas: Sequence[str],
-    spec: RewardGridSpec,
-    cfg: DemoConfig,
-    *,
-    seed: int = 0,
-    weighting: str = "binary",
-    max_windows: int | None = None,
-    rng: np.random.Generator | None = None,
-) -> DemoSet:
-    """Expert windows of sampled routes in ``areas``, with their ground-truth BEV inputs.
-
-    Args:
-        areas: area names (use ``area_names("train")`` / ``area_names("heldout")``).
-        spec: the reward grid derivation (:func:`~creste_lab.reward.config.reward_grid`).
-        cfg: route and window settings.
-        seed: world and route seed.
-        weighting: expert rasterisation, ``"binary"`` or ``"time"`` (:func:`rasterise_path`).
-        max_windows: keep at most this many windows (a random subset drawn with ``rng``).
-        rng: generator for the subset (required with ``max_windows``).
-
-    Returns:
-        A :class:`DemoSet`.
-
-    Raises:
-        ValueError: when no window passes the filters.
-    """
-    grid = spec.grid
-    windows: list[DemoWindow] = []
-    for area in areas:
-        for r, poses in enumerate(expert_routes(area, cfg, seed=seed)):
-            for start, dev in select_windows(poses, cfg):
-                w = make_window(f"{area}_r{r:03d}", area, poses, start, dev, cfg, grid)
-                if w is not None:
-                    windows.append(w)
-    if not windows:
-        raise ValueError(f"build_demo_set: no expert window passed the filters in areas {list(areas)}")
-    if max_windows is not None and len(windows) > max_windows:
-        if rng is None:
-            raise ValueError("build_demo_set: max_windows needs an rng")
-        keep = np.sort(rng.choice(len(windows), size=max_windows, replace=False))
-        windows = [windows[k] for k in keep]
-    feats, visits, cost = [], [], []
-    dt = 1.0 / cfg.rate_hz
-    for w in windows:
-        world = cached_world(w.area, 0.1, seed)
-        feats.append(world_bev_features(world, w.pose_xyyaw, grid))
-        t = np.arange(len(w.xy_ego)) * dt
-        visits.append(rasterise_path(w.xy_ego, grid, weighting=weighting, timestamps_s=t))
-        cost.append(torch.from_numpy(world_bev_cost(world, w.pose_xyyaw, grid)))
-    logger.info("build_demo_set: %d windows from %s", len(windows), list(areas))
-    return DemoSet(
-        spec, tuple(windows), torch.stack(feats), torch.stack(visits),
-        torch.tensor([w.start_cell for w in windows], dtype=torch.long),
-        torch.tensor([w.goal_cell for w in windows], dtype=torch.long), torch.stack(cost),
-    )
 
 
 def balanced_resample(deviations_m: np.ndarray, rng: np.random.Generator, *, bins: int = 20) -> np.ndarray:
@@ -471,26 +361,32 @@ def balanced_resample(deviations_m: np.ndarray, rng: np.random.Generator, *, bin
 
 def sequence_demo_set(root: str | Path, sequence: str, *, preset: str = "lab", frames: Sequence[int] | None = None, every: int = 5,
                       features: Callable[[DemoWindow], Tensor] | None = None) -> DemoSet:  # fmt: skip
-    """Expert windows starting at ``frames`` (default: every ``every``-th frame) of a generated sequence.
+    """Expert windows starting at ``frames`` (default: every ``every``-th frame) of a recorded or generated sequence.
 
-    The expert of a window is the recorded drive itself (the generator drives the expert path). Its
-    inputs are the ground-truth structured BEV of the sequence's world crop, or ``features(window)`` —
-    e.g. the perceptual encoder's ``y_bev`` of the window's first frame, cut to the reward grid — so a
-    reward can be trained on what the robot perceives.
+    The expert of a window is the recorded drive itself: the robot's poses (``poses/dense``), as its operator drove
+    it (the generator drives its planned expert path). Its inputs are ``features(window)`` — e.g. the perceptual
+    encoder's ``y_bev`` of the window's first frame, cut to the reward grid (:func:`~creste_lab.runtime.weights.\
+encoder_window_features`) — or, by default, the ground-truth structured BEV of the sequence's world crop.
+
+    Ground truth (``sim_gt/``, :func:`~creste_lab.data.groundtruth.has_ground_truth`) is optional: without it the
+    windows have no hidden cost (``cost`` is None; training does not need it) and ``features`` must be given.
 
     Returns:
         A :class:`DemoSet` whose keys are ``(sequence, frame)`` (as the inspector stores annotations).
 
     Raises:
-        ValueError: no usable window.
+        ValueError: no usable window, or neither ``features`` nor ground truth.
     """
     from creste_lab.config import get_preset
     from creste_lab.data.coda import CodaDataset
+    from creste_lab.data.groundtruth import has_ground_truth, load_ground_truth
     from creste_lab.reward.config import get_reward_preset, reward_grid
-    from creste_lab.data.groundtruth import load_ground_truth
 
     ds = CodaDataset(root)
-    gt = load_ground_truth(root, sequence)
+    gt = load_ground_truth(root, sequence) if has_ground_truth(root, sequence) else None
+    if gt is None and features is None:
+        raise ValueError(f"sequence_demo_set: {root}/{sequence} has no ground truth (sim_gt/{sequence}), so its "
+                         "windows need features=... (e.g. the encoder's y_bev, runtime.weights.encoder_window_features)")
     traj = ds.poses(sequence)
     poses = np.c_[traj.xyz_m[:, :2], traj.yaw_rad]
     spec = reward_grid(get_preset(preset).bev)
@@ -507,7 +403,8 @@ def sequence_demo_set(root: str | Path, sequence: str, *, preset: str = "lab", f
     make = features if features is not None else (lambda w: world_bev_features(gt.world, w.pose_xyyaw, spec.grid))
     feats = torch.stack([_feature_tensor(make(w)) for w in windows])
     visits = torch.stack([rasterise_path(w.xy_ego, spec.grid, weighting="binary") for w in windows])
-    cost = torch.stack([torch.from_numpy(world_bev_cost(gt.world, w.pose_xyyaw, spec.grid)) for w in windows])
+    cost = None if gt is None else torch.stack([torch.from_numpy(world_bev_cost(gt.world, w.pose_xyyaw, spec.grid))
+                                                for w in windows])  # fmt: skip
     return DemoSet(spec, tuple(windows), feats, visits, torch.tensor([w.start_cell for w in windows]),
                    torch.tensor([w.goal_cell for w in windows]), cost)  # fmt: skip
 
@@ -526,6 +423,10 @@ def concat_demo_sets(sets: Sequence[DemoSet]) -> DemoSet:
     for d in sets[1:]:
         if d.spec != spec or d.features.shape[1] != sets[0].features.shape[1]:
             raise ValueError("concat_demo_sets: demo sets differ in reward grid or feature channels")
+    have_cost = [d.cost is not None for d in sets]
+    if any(have_cost) and not all(have_cost):
+        raise ValueError("concat_demo_sets: some demo sets have a hidden cost (ground truth) and some do not")
     return DemoSet(spec, tuple(w for d in sets for w in d.windows), torch.cat([d.features for d in sets]),
                    torch.cat([d.expert_visits for d in sets]), torch.cat([d.start_cells for d in sets]),
-                   torch.cat([d.goal_cells for d in sets]), torch.cat([d.cost for d in sets]))  # fmt: skip
+                   torch.cat([d.goal_cells for d in sets]),
+                   torch.cat([d.cost for d in sets]) if all(have_cost) else None)  # fmt: skip

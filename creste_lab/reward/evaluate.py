@@ -219,7 +219,7 @@ def rollout_deviation(reward: Tensor, demos: DemoSet, cfg: IrlConfig) -> np.ndar
 
 def oracle_reward(demos: DemoSet, *, lethal_reward: float = -20.0) -> Tensor:
     """(N, H, W) reward = −hidden cost (lethal cells at ``lethal_reward``): an upper-bound baseline."""
-    c = demos.cost.clone()
+    c = demos.require_cost("oracle_reward").clone()
     return torch.where(torch.isfinite(c), -c, torch.full_like(c, lethal_reward))
 
 
@@ -336,8 +336,9 @@ def cost_ranking(
     from creste_lab.reward.bev_inputs import world_bev_terrain
 
     r = reward.detach().cpu().numpy() if isinstance(reward, Tensor) else np.asarray(reward)
-    if r.shape != tuple(demos.cost.shape):
-        raise ValueError(f"cost_ranking: reward {r.shape} must match the demos' cost {tuple(demos.cost.shape)}")
+    cost = demos.require_cost("cost_ranking")
+    if r.shape != tuple(cost.shape):
+        raise ValueError(f"cost_ranking: reward {r.shape} must match the demos' cost {tuple(cost.shape)}")
     fov = demos.spec.fov_mask()
     if max_range_m is not None:
         xy = demos.grid.cell_centres()
@@ -349,7 +350,7 @@ def cost_ranking(
     group_of = class_group_index()
     names = list(CLASS_GROUPS)
     for k, w in enumerate(demos.windows):
-        c = demos.cost[k].numpy()[fov].astype(np.float64)
+        c = cost[k].numpy()[fov].astype(np.float64)
         lv = np.where(np.isfinite(c), np.round(c / level_step), np.inf)
         p = -r[k][fov].astype(np.float64)
         dc, dp = _concordance(lv, p, np.unique(lv))
@@ -399,8 +400,9 @@ def cost_by_range(reward: Tensor | np.ndarray, demos: DemoSet, world_of: Callabl
     from creste_lab.reward.bev_inputs import world_bev_terrain
 
     r = reward.detach().cpu().numpy() if isinstance(reward, Tensor) else np.asarray(reward)
-    if r.shape != tuple(demos.cost.shape):
-        raise ValueError(f"cost_by_range: reward {r.shape} must match the demos' cost {tuple(demos.cost.shape)}")
+    cost = demos.require_cost("cost_by_range")
+    if r.shape != tuple(cost.shape):
+        raise ValueError(f"cost_by_range: reward {r.shape} must match the demos' cost {tuple(cost.shape)}")
     fov = demos.spec.fov_mask()
     xy = demos.grid.cell_centres()[fov]
     rng_m = np.hypot(xy[:, 0], xy[:, 1])

@@ -48,10 +48,14 @@ from creste_lab.geometry import BevGrid
 from creste_lab.planning.navigator import CostMap, NavCommand, NavigatorConfig, plan_step, reward_to_cost
 from creste_lab.runtime.contract import ContractError, check_frame
 from creste_lab.runtime.precision import PRECISIONS, Candidate, PrecisionChoice, resolve_precision, time_per_call
-from creste_lab.sim.cost import OBSTACLE_HEIGHT_M
 from creste_lab.types import SensorFrame
 
-__all__ = ["RuntimeConfig", "FrameResult", "CrestePipeline", "lidar_obstacles", "non_finite_reason", "STAGES"]
+OBSTACLE_MIN_M = 0.25
+"""Default height above the ground plane from which a LiDAR return is an obstacle: a curb the robot climbs is lower.
+The embedded world's operator treats columns above the same height as lethal (its ``OBSTACLE_HEIGHT_M``; a test keeps
+the two equal); set :attr:`RuntimeConfig.obstacle_min_m` for your robot."""
+
+__all__ = ["OBSTACLE_MIN_M", "RuntimeConfig", "FrameResult", "CrestePipeline", "lidar_obstacles", "non_finite_reason", "STAGES"]
 
 log = logging.getLogger(__name__)
 
@@ -78,8 +82,8 @@ class RuntimeConfig:
     """Clamp of the normalised learned cost (the reference's runtime uses 244/255)."""
     allow_new_calibration: bool = False
     """Accept a LiDAR → camera mounting that differs from the contract's (same intrinsics)."""
-    obstacle_min_m: float = OBSTACLE_HEIGHT_M
-    """LiDAR points higher than this above the ground plane are obstacles (the simulated operator's threshold)."""
+    obstacle_min_m: float = OBSTACLE_MIN_M
+    """LiDAR points higher than this above the ground plane are obstacles (:data:`OBSTACLE_MIN_M`)."""
     obstacle_max_m: float = 1.5
     """…up to this height (overhangs above the robot are not)."""
 
@@ -120,7 +124,7 @@ class FrameResult:
         return float(sum(self.latency_ms.values()))
 
 
-def lidar_obstacles(points: np.ndarray, grid: BevGrid, lidar_height_m: float, min_m: float = OBSTACLE_HEIGHT_M, max_m: float = 1.5) -> np.ndarray:
+def lidar_obstacles(points: np.ndarray, grid: BevGrid, lidar_height_m: float, min_m: float = OBSTACLE_MIN_M, max_m: float = 1.5) -> np.ndarray:
     """(H, W) bool cells holding a LiDAR return between ``min_m`` and ``max_m`` above the ground plane.
 
     The ground is the plane ``z = −lidar_height_m`` of the LiDAR frame (a flat-ground check like the

@@ -1,4 +1,5 @@
-"""Frame sources of the runtime: a CODa-layout folder, a ROS bag (:mod:`creste_lab.runtime.bag`), the live embedded world.
+"""Frame sources of the runtime: a CODa-layout folder, a ROS bag (:mod:`creste_lab.runtime.bag`); the embedded world
+renders a third one on the fly (``live_frames`` of the simulator's ``generate`` module).
 
 A source is any iterable of :class:`SensorFrame` and :class:`Skipped` items, in time order. A
 :class:`Skipped` item stands for a frame the source could not assemble — a dropped LiDAR message, an
@@ -22,7 +23,7 @@ from typing import Union
 from creste_lab.data.coda import CodaDataset
 from creste_lab.types import SensorFrame
 
-__all__ = ["Skipped", "SourceItem", "coda_frames", "live_frames"]
+__all__ = ["Skipped", "SourceItem", "coda_frames"]
 
 log = logging.getLogger(__name__)
 
@@ -78,18 +79,3 @@ def coda_frames(root: str | Path, sequences: Sequence[str] | None = None, frames
                 yield ds.frame(seq, f)
             except (ValueError, OSError) as e:  # CodaFormatError is a ValueError
                 yield Skipped(seq, f, float("nan"), f"{type(e).__name__}: {e}")
-
-
-def live_frames(area: str = "kamppi", *, preset: str = "lab", seed: int = 0, num_frames: int = 80, sequence: str = "live") -> Iterator[SensorFrame]:
-    """Frames rendered on the fly from the embedded world (the generator's drive, nothing written).
-
-    Frame ``k`` equals frame ``k`` of ``creste-lab sim generate`` with the same arguments, before the
-    image's JPEG encoding (``--image-format png`` gives the identical image on disk).
-    """
-    from creste_lab.sim.generate import GenerateSpec, plan_drive, render_frame, simulated_gps
-
-    drive = plan_drive(GenerateSpec(preset=preset, area=area, seed=seed, num_frames=num_frames, sequence=sequence))
-    calib = drive.calibration()
-    gps = simulated_gps(drive)
-    for k in range(num_frames):
-        yield render_frame(drive, k, calib, gps[k])[0]

@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import logging
 import tempfile
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -45,7 +46,7 @@ from creste_lab.sim.scene import World
 from creste_lab.sim.world import build_world
 from creste_lab.types import Calibration, GpsFix, SensorFrame, Trajectory
 
-__all__ = ["GENERATOR_VERSION", "GenerateSpec", "SimulatedDrive", "plan_drive", "rig_at", "rig_calibration", "render_frame", "render_sensors", "simulated_gps", "generate_sequence", "verify_manifest", "compare_regenerated", "VerifyReport", "file_sha256"]
+__all__ = ["GENERATOR_VERSION", "GenerateSpec", "SimulatedDrive", "plan_drive", "rig_at", "rig_calibration", "render_frame", "render_sensors", "simulated_gps", "live_frames", "generate_sequence", "verify_manifest", "compare_regenerated", "VerifyReport", "file_sha256"]
 
 log = logging.getLogger(__name__)
 
@@ -425,3 +426,18 @@ def verify_manifest(root: str | Path, *, progress: bool = False) -> VerifyReport
     with tempfile.TemporaryDirectory() as tmp:
         generate_sequence(spec, tmp, progress=progress)
         return compare_regenerated(root, tmp)
+
+
+def live_frames(area: str = "kamppi", *, preset: str = "lab", seed: int = 0, num_frames: int = 80,
+                sequence: str = "live") -> Iterator[SensorFrame]:  # fmt: skip
+    """Frames rendered on the fly from the embedded world (the generator's drive, nothing written): a frame source
+    for :func:`creste_lab.runtime.runner.run_stream` like :func:`~creste_lab.runtime.sources.coda_frames`.
+
+    Frame ``k`` equals frame ``k`` of ``creste-lab sim generate`` with the same arguments, before the
+    image's JPEG encoding (``--image-format png`` gives the identical image on disk).
+    """
+    drive = plan_drive(GenerateSpec(preset=preset, area=area, seed=seed, num_frames=num_frames, sequence=sequence))
+    calib = drive.calibration()
+    gps = simulated_gps(drive)
+    for k in range(num_frames):
+        yield render_frame(drive, k, calib, gps[k])[0]

@@ -127,8 +127,8 @@ class Inspector:
             true terrain. ``None`` (default): the layers of the shipped weights (module docstring).
         retrain: called with the :class:`~creste_lab.reward.annotations.AnnotationStore` by the retrain button;
             may return a dict of new layers to show. ``None`` (default): fine-tune the shipped reward on the
-            store (or, without the weights, train one on the ground-truth BEV; no button without ground
-            truth, which the expert windows need); ``False``: no button.
+            store on the encoder's features (a recorded sequence: its own drive is the expert), or, without the
+            weights, train one on the ground-truth BEV (no button when there are neither); ``False``: no button.
         annotator: name recorded with drawn labels (``human:<name>``).
         horizon: expert poses shown ahead (50 = 5 s at 10 Hz, the reference's label horizon).
         encoder_dir: encoder export of the default layers (default: the shipped ``lab`` encoder).
@@ -603,9 +603,9 @@ class Inspector:
 
         Built on the first press (importing the training code pulls in torch), then kept.
         """
-        if self.gt is None:
-            return None  # the expert windows come from the generator's ground truth
         lm, made = self.learned, {}
+        if self.gt is None and lm is None:
+            return None  # without ground truth the windows need the encoder's features as inputs
         legend = colorbar_html("viridis", 0, 1, "retrained reward, a.u. (higher = preferred), min–max of each frame", ends=("low", "high"),
                                note="fine-tuned from the shipped reward on the store's labels; grey: outside the FOV" if lm is not None
                                else "trained on the ground-truth BEV and the store's labels; grey: outside the FOV")  # fmt: skip

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from creste_lab.reward.annotator import WorldAnnotator
 from creste_lab.reward.active import counterfactual_inputs, counterfactual_paths, counterfactual_visits, run_active_learning
 from creste_lab.reward.annotations import BAD, GOOD, Annotation, AnnotationStore
 from creste_lab.reward.config import IrlConfig, MsfcnConfig, get_reward_preset
@@ -261,6 +262,6 @@ class TestRankingData:
                                        max_selected=3),
         )  # fmt: skip
         res = run_active_learning(street_demos, cfg, AnnotationStore(tmp_path / "s"), generator=torch.Generator().manual_seed(0),
-                                  rng=np.random.default_rng(0), world_of=lambda a: street_crop)  # fmt: skip
+                                  rng=np.random.default_rng(0), annotator=WorldAnnotator(lambda a: street_crop, cfg.annotator))  # fmt: skip
         hist = res.rounds[0].train.history
         assert "rank_loss" in hist[-1] and "rank_loss" not in res.phase1.history[-1]

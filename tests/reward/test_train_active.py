@@ -10,6 +10,7 @@ import pytest
 import torch
 from torch import nn
 
+from creste_lab.reward.annotator import WorldAnnotator
 from creste_lab.reward.active import (
     annotate_policy_paths,
     annotate_windows,
@@ -196,7 +197,7 @@ class TestActive:
         assert isinstance(cfg, RewardConfig)
         store = AnnotationStore(tmp_path / "store")
         res = run_active_learning(street_demos, cfg, store, generator=torch.Generator().manual_seed(0),
-                                  rng=np.random.default_rng(0), world_of=lambda a: street_crop, out_dir=tmp_path)  # fmt: skip
+                                  rng=np.random.default_rng(0), annotator=WorldAnnotator(lambda a: street_crop, cfg.annotator), out_dir=tmp_path)  # fmt: skip
         assert len(res.rounds) == 1 and len(res.rounds[0].selected) == 3 and len(store) == 3
         assert res.rounds[0].deviation_m.shape == (len(street_demos),)
         assert (tmp_path / "phase1" / "reward.safetensors").is_file() and (tmp_path / "round0" / "reward.json").is_file()
@@ -206,7 +207,7 @@ class TestActive:
         cfg = get_reward_preset("lab", quick=True)
         store = AnnotationStore(tmp_path / "store")
         rng = np.random.default_rng(0)
-        annotate_windows(street_demos, np.array([0, 1, 2]), cfg, store, rng, world_of=lambda a: street_crop)
+        annotate_windows(street_demos, np.array([0, 1, 2]), cfg, store, rng, annotator=WorldAnnotator(lambda a: street_crop, cfg.annotator))
         w = street_demos.windows
         e = [win.path_ego for win in w]
         human = Annotation(w[4].sequence, w[4].frame, (e[4], e[4] + [0.0, -1.5]), np.array([GOOD, BAD]), annotator="human")
@@ -216,7 +217,7 @@ class TestActive:
         # 3: not annotated; 4: a person's labels
         paths = [e[0] + [0.0, 1.5], e[1], e[2] + [0.0, -0.2], e[3] + [0.0, 1.5], e[4] + [0.0, 1.5], e[5]]
         idx = np.arange(6)
-        assert annotate_policy_paths(street_demos, idx, paths, cfg, store, world_of=lambda a: street_crop) == 2
+        assert annotate_policy_paths(street_demos, idx, paths, store, annotator=WorldAnnotator(lambda a: street_crop, cfg.annotator)) == 2
         a0, a2 = store.load(w[0].sequence, w[0].frame), store.load(w[2].sequence, w[2].frame)
         assert len(a0.trajectories) == len(before[0].trajectories) + 1 and np.array_equal(a0.trajectories[-1], paths[0])
         assert a0.labels[-1] == BAD and "road" in a0.reasons[-1]
@@ -225,7 +226,7 @@ class TestActive:
         for k in (1, 4):
             assert len(store.load(w[k].sequence, w[k].frame).trajectories) == len(before[k].trajectories)
         assert (w[3].sequence, w[3].frame) not in store
-        assert annotate_policy_paths(street_demos, idx, paths, cfg, store, world_of=lambda a: street_crop) == 0  # once
+        assert annotate_policy_paths(street_demos, idx, paths, store, annotator=WorldAnnotator(lambda a: street_crop, cfg.annotator)) == 0  # once
 
     def test_phase_two_with_policy_candidates(self, street_demos, street_crop, tmp_path) -> None:
         base = get_reward_preset("lab", quick=True)
@@ -234,7 +235,7 @@ class TestActive:
         cfg = dataclasses.replace(base, msfcn=TINY, irl=dataclasses.replace(FAST, epochs=1), active=active)
         store = AnnotationStore(tmp_path / "store")
         res = run_active_learning(street_demos, cfg, store, generator=torch.Generator().manual_seed(0),
-                                  rng=np.random.default_rng(0), world_of=lambda a: street_crop)  # fmt: skip
+                                  rng=np.random.default_rng(0), annotator=WorldAnnotator(lambda a: street_crop, cfg.annotator))  # fmt: skip
         k = cfg.counterfactuals.num
         sizes = [len(store.load(*key).trajectories) for key in res.rounds[0].selected]
         assert len(sizes) == 3 and all(n in (k + 1, k + 2) for n in sizes) and max(sizes) == k + 2
@@ -245,7 +246,7 @@ class TestActive:
                                      max_selected=3, phase3_init="warm")  # fmt: skip
         cfg = dataclasses.replace(base, msfcn=TINY, irl=dataclasses.replace(FAST, epochs=1, lr=1e-5), active=active)
         res = run_active_learning(street_demos, cfg, AnnotationStore(tmp_path / "store"), generator=torch.Generator().manual_seed(0),
-                                  rng=np.random.default_rng(0), world_of=lambda a: street_crop)  # fmt: skip
+                                  rng=np.random.default_rng(0), annotator=WorldAnnotator(lambda a: street_crop, cfg.annotator))  # fmt: skip
         p1 = predict_reward(res.phase1.model, street_demos.features)
         p3 = predict_reward(res.final.model, street_demos.features)
         scratch = predict_reward(MultiScaleFCN(street_demos.features.shape[1], TINY), street_demos.features)

@@ -23,7 +23,7 @@ from creste_lab.reward.config import reward_grid
 from creste_lab.reward.train import load_checkpoint
 from creste_lab.runtime import ContractError, CrestePipeline, PathGuidance, RuntimeConfig, Skipped, coda_frames, run_stream
 from creste_lab.runtime.bag import BagError, bag_frames, write_bag
-from creste_lab.runtime.closed_loop import warp_cost_map
+from creste_lab.eval.closed_loop import warp_cost_map
 from creste_lab.runtime.contract import check_frame
 from creste_lab.types import Calibration, SensorFrame
 
@@ -249,7 +249,7 @@ def test_sensor_loop_cost_takes_the_lethal_mask_from_shared_obstacles(pipe):
     """With ``obstacles`` the lethal mask is the shared check's on every tick; the cost stays the chain's."""
     from creste_lab.eval.costs import SimFrame
     from creste_lab.planning.navigator import CostMap
-    from creste_lab.runtime.closed_loop import SensorLoopCost
+    from creste_lab.eval.closed_loop import SensorLoopCost
 
     g = pipe.spec.grid
     rng = np.random.default_rng(0)
@@ -276,7 +276,7 @@ def test_sensor_loop_cost_takes_the_lethal_mask_from_shared_obstacles(pipe):
 
 def test_live_source_matches_the_generator():
     """The live world's frame 0 is the sample's frame 0 (LiDAR bit-exact; image before JPEG close)."""
-    from creste_lab.runtime.sources import live_frames
+    from creste_lab.sim.generate import live_frames
 
     ds = CodaDataset(sample_root())
     meta = ds.meta(SAMPLE_SEQUENCE)

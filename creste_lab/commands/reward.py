@@ -1,4 +1,4 @@
-"""Headless commands of the reward stage (the lead registers them in ``creste_lab/cli.py``).
+"""Headless commands of the reward stage on the embedded world (registered in ``creste_lab/cli.py``).
 
 ``creste-lab train-reward`` → :func:`train_reward`, ``creste-lab counterfactuals`` → :func:`counterfactuals`,
 ``creste-lab active-learning`` → :func:`active_learning`, ``creste-lab eval-reward`` → :func:`eval_reward`.
@@ -20,13 +20,14 @@ from creste_lab.config import get_preset
 from creste_lab.data.atomic import atomic_save_json
 from creste_lab.reward.active import annotate_windows, counterfactual_inputs, run_active_learning, select_for_annotation
 from creste_lab.reward.annotations import AnnotationStore
-from creste_lab.reward.annotator import SimulatedAnnotator
+from creste_lab.reward.annotator import WorldAnnotator
 from creste_lab.reward.config import RewardConfig, get_reward_preset, reward_grid
 from creste_lab.reward.counterfactuals import generate_counterfactuals
-from creste_lab.reward.demos import DemoSet, build_demo_set, cached_world
+from creste_lab.reward.demos import DemoSet
 from creste_lab.reward.evaluate import evaluate_reward, rollout_deviation
 from creste_lab.reward.train import load_checkpoint, predict_reward, train_reward_model
 from creste_lab.sim.areas import area_names
+from creste_lab.sim.demos import build_demo_set, cached_world
 
 __all__ = ["train_reward", "counterfactuals", "active_learning", "eval_reward", "load_demos"]
 
@@ -139,18 +140,15 @@ def counterfactuals(
     else:
         idx = np.arange(min(limit, len(demos)))
     store = AnnotationStore(out)
-    n = annotate_windows(demos, idx, cfg, store, np.random.default_rng(seed))
+    n = annotate_windows(demos, idx, cfg, store, np.random.default_rng(seed), annotator=WorldAnnotator(cached_world, cfg.annotator))
     logger.info("counterfactuals: %d selected, %d written to %s", len(idx), n, out)
     return Path(out)
 
 
 def _heldout_annotations(demos: DemoSet, cfg: RewardConfig, seed: int) -> list:
     rng = np.random.default_rng([seed, 7])
-    return [
-        SimulatedAnnotator(cached_world(w.area), cfg.annotator).annotate(
-            w.sequence, w.frame, w.pose_xyyaw, generate_counterfactuals(w.path_ego, rng, cfg.counterfactuals))
-        for w in demos.windows
-    ]  # fmt: skip
+    operator = WorldAnnotator(cached_world, cfg.annotator)
+    return [operator.annotate(w, generate_counterfactuals(w.path_ego, rng, cfg.counterfactuals)) for w in demos.windows]
 
 
 def eval_reward(
@@ -217,7 +215,8 @@ def active_learning(
     out = Path(out)
     train = load_demos(preset, tuple(areas) or tuple(area_names("train")), cfg, seed=seed, max_windows=max_windows)
     res = run_active_learning(train, cfg, AnnotationStore(out / "annotations"), generator=torch.Generator().manual_seed(seed),
-                              rng=np.random.default_rng(seed), out_dir=out, progress=progress)  # fmt: skip
+                              rng=np.random.default_rng(seed), out_dir=out, annotator=WorldAnnotator(cached_world, cfg.annotator),
+                              progress=progress)  # fmt: skip
     held = load_demos(preset, tuple(area_names("heldout")), cfg, seed=seed + 1000, max_windows=max_windows)
     anns = _heldout_annotations(held, cfg, seed)
     report = {"phase1": evaluate_reward(predict_reward(res.phase1.model, held.features), held, cfg.irl, cached_world,

@@ -61,7 +61,7 @@ def run(
 
     from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
     from creste_lab.runtime.runner import PathGuidance, run_stream
-    from creste_lab.runtime.sources import coda_frames, live_frames
+    from creste_lab.runtime.sources import coda_frames
     from creste_lab.runtime.weights import lab_weights
 
     cfg = RuntimeConfig(device=device, precision=precision, channels_last=channels_last, compile=compile, threads=threads,
@@ -78,10 +78,9 @@ def run(
         items = coda_frames(root, seqs)
         total = sum(len(ds.frames(s)) for s in seqs)
         if len(seqs) == 1:  # a generated sequence's planned route, else the recorded drive
-            expert = Path(root) / "sim_gt" / seqs[0] / "expert.npz"
-            if expert.is_file():
-                from creste_lab.data.groundtruth import load_ground_truth
+            from creste_lab.data.groundtruth import has_ground_truth, load_ground_truth
 
+            if has_ground_truth(root, seqs[0]):
                 guidance = PathGuidance(load_ground_truth(root, seqs[0]).expert_xy_m)
             else:
                 guidance = PathGuidance(ds.poses(seqs[0]).xyz_m[:, :2])
@@ -93,7 +92,7 @@ def run(
         stats = BagStats()
         items = bag_frames(path, stats=stats)
     else:
-        from creste_lab.sim.generate import GenerateSpec, plan_drive
+        from creste_lab.sim.generate import GenerateSpec, live_frames, plan_drive
 
         drive = plan_drive(GenerateSpec(preset=pipe.pipeline.name, area=area, seed=seed, num_frames=num_frames))
         guidance = PathGuidance(drive.expert_xy)
@@ -124,10 +123,11 @@ def train_runtime_weights(
     method: Literal["irl", "distill"] = "distill",
     teacher: Path | None = None,
     teacher_nocf: Path | None = None,
+    annotations: Path | None = None,
     install: bool = False,
     progress: bool = True,
 ) -> None:
-    """Reproduce the shipped lab weights' reward half: train the runtime reward on an encoder's output.
+    """Train the runtime reward on an encoder's output: the shipped lab weights' reward half, or a reward for your drives.
 
     The encoder half is ``creste-lab train-encoder`` (see ``creste_lab/weights/lab/provenance.json``
     for the exact commands); this trains the rewards on the encoder's ``y_bev`` of every sequence in ``data``
@@ -136,10 +136,15 @@ def train_runtime_weights(
     ``reward_nocf/`` to the ground-truth-BEV rewards ``--teacher`` and ``--teacher-nocf`` on the same windows
     (``docs/reward.md``: on the lab encoder IRL prices range, distillation prices terrain).
 
+    Your own drives (a CODa-layout folder without ``sim_gt``): ``--method irl --data DIR``. The expert is the recorded
+    drive; Phase III trains on the counterfactuals a person labelled in the viewer (``--annotations``, the store of
+    ``creste-lab view --data DIR``), and the report lists under ``to_label`` the windows worth labelling next.
+
     Args:
         out: output folder.
         encoder: encoder export folder (default: the shipped one).
-        data: generated dataset roots (every sequence in each is used; default: the bundled sample).
+        data: CODa-layout dataset roots, generated or recorded (every sequence in each is used; default: the bundled
+            sample).
         heldout: generated dataset roots scored after training.
         every: a window starts at every ``every``-th frame.
         rounds: Phase II–III rounds (default: the preset's).
@@ -149,6 +154,7 @@ def train_runtime_weights(
         teacher: with ``distill``, the reward trained on the ground-truth BEV that ``reward/`` learns from
             (default: the shipped ``reward_gt``).
         teacher_nocf: with ``distill``, the one ``reward_nocf/`` learns from (default: the shipped ``reward_gt_nocf``).
+        annotations: with ``irl``, an annotation store of a person's labels that Phase III trains on.
         install: copy the result (encoder in fp16) into the package's ``weights/lab``.
         progress: progress bars.
     """
@@ -168,11 +174,14 @@ def train_runtime_weights(
     enc = encoder or lab_weights("encoder")
     pairs = [(r, s) for r in (data or [sample_root()]) for s in CodaDataset(r).sequences()]
     held = [(r, s) for r in (heldout or []) for s in CodaDataset(r).sequences()]
+    if annotations is not None and method != "irl":
+        raise ValueError("--annotations goes with --method irl (distillation learns from a teacher reward, not labels)")
     if method == "distill":
         teachers = {"reward": teacher or lab_weights("reward_gt"), "reward_nocf": teacher_nocf or lab_weights("reward_gt_nocf")}
         rep = distill_runtime_reward(enc, pairs, out, teachers, every=every, seed=seed, heldout=held, progress=progress)
     elif method == "irl":
-        rep = train_runtime_reward(enc, pairs, out, every=every, seed=seed, quick=quick, rounds=rounds, heldout=held, progress=progress)
+        rep = train_runtime_reward(enc, pairs, out, every=every, seed=seed, quick=quick, rounds=rounds, heldout=held,
+                                   annotations=annotations, progress=progress)  # fmt: skip
     else:
         raise ValueError(f"--method must be 'irl' or 'distill', got {method!r}")
     print(json.dumps(rep, indent=1))
