@@ -336,3 +336,10 @@ def test_distilled_runtime_reward_reads_the_encoders_output(exports, tmp_path):
     frame = CodaDataset(sample_root()).frame(SAMPLE_SEQUENCE, 0)
     r = pipe.reward(pipe.perceive(*pipe.preprocess(frame)))
     assert r.shape == pipe.spec.grid.shape and np.isfinite(r).all()
+
+
+def test_runtime_obstacle_height_is_the_embedded_operators():
+    from creste_lab.runtime.pipeline import OBSTACLE_MIN_M
+    from creste_lab.sim.cost import OBSTACLE_HEIGHT_M
+
+    assert RuntimeConfig().obstacle_min_m == OBSTACLE_MIN_M == OBSTACLE_HEIGHT_M  # the runtime's own default, kept equal
