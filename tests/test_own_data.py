@@ -151,3 +151,28 @@ def test_train_label_retrain_and_run_without_ground_truth(recorded, tmp_path):
         max_frames=6, progress=False)  # fmt: skip
     report = json.loads((tmp_path / "run" / "report.json").read_text())
     assert report["processed"] == 6 and not report["skipped"]
+
+
+@pytest.mark.slow
+def test_the_viewer_labels_and_retrains_a_sequence_without_ground_truth(recorded, tmp_path):
+    from creste_lab.reward.annotations import BAD
+    from creste_lab.viz.inspector import Inspector
+
+    ins = Inspector(recorded, store_root=tmp_path / "store", background=False)
+    try:
+        assert ins.gt is None and "terrain (ground truth)" not in ins.layers and ins.learned is not None
+        assert ins.retrain_button.visible  # the recorded drive is the expert, the encoder's y_bev the input
+        frame = 30
+        ins.show_frame(frame)
+        T, z = ins.T_world_lidar(frame), ins._ground_z(frame)
+        for x, y in ((2.5, 1.0), (5.0, 2.5), (7.0, 1.0)):  # a click on the ground, seen from behind the robot
+            target = np.r_[T[:2, 3] + x * T[:2, 0] + y * T[:2, 1], z]
+            origin = np.r_[T[:2, 3] - 4.0 * T[:2, 0], z + 6.0]
+            assert "waypoint" in ins.click(origin, (target - origin) / np.linalg.norm(target - origin))
+        assert "saved" in ins.save_drawing()
+        assert ins.store.load(SAMPLE_SEQUENCE, frame).labels.tolist()[-1] == BAD
+        assert "retrained" in ins.retrain()
+        rgb, grid = ins.layers["reward (retrained)"](frame)
+        assert grid.shape == ins.learned.reward_grid.shape and rgb.std() > 0
+    finally:
+        ins.stop()
