@@ -73,9 +73,9 @@ def test_core_stages_import_with_the_simulator_blocked():
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory) -> Path:
-    """The bundled sample with its ground truth deleted: what a user's CODa folder looks like."""
+    """The bundled sample without its ground truth and generator metadata: what a user's CODa folder holds."""
     root = tmp_path_factory.mktemp("own") / "coda"
-    shutil.copytree(sample_root(), root, ignore=shutil.ignore_patterns("sim_gt", "manifest.json"))
+    shutil.copytree(sample_root(), root, ignore=shutil.ignore_patterns("sim_gt", "meta", "manifest.json"))
     assert not has_ground_truth(root, SAMPLE_SEQUENCE) and CodaDataset(root).sequences() == [SAMPLE_SEQUENCE]
     return root
 

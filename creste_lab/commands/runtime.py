@@ -177,6 +177,12 @@ def train_runtime_weights(
     if annotations is not None and method != "irl":
         raise ValueError("--annotations goes with --method irl (distillation learns from a teacher reward, not labels)")
     if method == "distill":
+        from creste_lab.data.groundtruth import has_ground_truth
+
+        bare = [f"{r}/{s}" for r, s in pairs if not has_ground_truth(r, s)]
+        if bare:
+            raise ValueError(f"--method distill needs ground truth (sim_gt/) to read the teacher's inputs, and {bare[0]} "
+                             f"has none ({len(bare)} of {len(pairs)} sequences); for your own drives use --method irl")
         teachers = {"reward": teacher or lab_weights("reward_gt"), "reward_nocf": teacher_nocf or lab_weights("reward_gt_nocf")}
         rep = distill_runtime_reward(enc, pairs, out, teachers, every=every, seed=seed, heldout=held, progress=progress)
     elif method == "irl":

@@ -216,7 +216,7 @@ def train_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str 
     save_checkpoint(final, out / "reward", extra={**extra, "phase": "III (counterfactuals)"})
     report: dict = {"windows": len(demos), "annotated_windows": sum(demos.key(k) in store for k in range(len(demos))),
                     "bad_counterfactuals": res.rounds[-1].num_bad if res.rounds else 0,
-                    "to_label": sorted({f"{s}:{f}" for r in res.rounds for s, f in r.selected if (s, f) not in store})}
+                    "to_label": [f"{s}:{f}" for s, f in sorted({k for r in res.rounds for k in r.selected if k not in store})]}
     if heldout:
         report.update(score_rewards(encoder_dir, {"nocf": out / "reward_nocf", "cf": out / "reward"}, heldout,
                                     out / "heldout_annotations", preset=preset, every=every, seed=seed))  # fmt: skip
