@@ -32,6 +32,7 @@ import torch
 from torch import Tensor
 
 from creste_lab.config import PipelineConfig
+from creste_lab.data.classes import Terrain
 from creste_lab.data.coda import CodaDataset
 from creste_lab.encoder.model import feature_p2p
 from creste_lab.geometry import project_lidar_to_image
@@ -52,7 +53,8 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-_NUM_TERRAIN = 16
+_NUM_TERRAIN = len(Terrain)
+"""Classes of the ground truth's terrain rasters (:class:`~creste_lab.data.classes.Terrain`)."""
 
 
 class MissingLabelError(FileNotFoundError):

@@ -106,7 +106,10 @@ def label_config(preset: PipelineConfig | str) -> LabelConfig:
         return LabelConfig(
             depth=DepthConfig(accumulate_scans=50), pca_components=128, static_horizon=40, elevation_horizon=10
         )
-    return LabelConfig(depth=DepthConfig(accumulate_scans=10), pca_components=64, static_horizon=8, elevation_horizon=4)
+    if cfg.name == "lab":
+        return LabelConfig(depth=DepthConfig(accumulate_scans=10), pca_components=64, static_horizon=8, elevation_horizon=4)
+    raise ValueError(f"label_config: no label settings for preset {cfg.name!r}; valid presets: ['lab', 'paper'] "
+                     "(a new preset needs its own entry here, it does not inherit another's)")
 
 
 def frame_rng(seed: int, sequence: str, frame: int) -> np.random.Generator:

@@ -260,21 +260,31 @@ def _bilinear(cost: np.ndarray, rc: np.ndarray, unknown: float) -> np.ndarray:
     return np.where(inside, top + (bottom - top) * fr, unknown)
 
 
+def _weights(config: ArcPlannerConfig | None, discount: float | None, goal_weight: float | None,
+             footprint_radius_m: float | None, unknown_cost: float | None) -> tuple[float, float, float, float]:
+    """The scoring weights: each given one, else ``config``'s (else the defaults')."""
+    c = config or _D
+    return (c.discount if discount is None else discount, c.goal_weight if goal_weight is None else goal_weight,
+            c.footprint_radius_m if footprint_radius_m is None else footprint_radius_m,
+            c.unknown_cost if unknown_cost is None else unknown_cost)  # fmt: skip
+
+
 def score_arcs(
     cost_map: np.ndarray,
     arcs: ArcSet,
     grid: BevGrid,
     carrot_xy: np.ndarray,
     *,
-    discount: float = _D.discount,
-    goal_weight: float = _D.goal_weight,
+    discount: float | None = None,
+    goal_weight: float | None = None,
     lethal: np.ndarray | None = None,
-    footprint_radius_m: float = _D.footprint_radius_m,
-    unknown_cost: float = _D.unknown_cost,
+    footprint_radius_m: float | None = None,
+    unknown_cost: float | None = None,
     normalise: bool = True,
     truncate_at_lethal: bool = False,
     min_free_length_m: float = 0.5,
     free_path_weight: float = 0.0,
+    config: ArcPlannerConfig | None = None,
 ) -> ArcScores:
     """Score every arc on a cost map (vectorised over arcs and samples; rules in the module docstring).
 
@@ -294,15 +304,16 @@ def score_arcs(
         arcs: the arc fan (:func:`make_arcs`).
         grid: the cost map's ego-frame grid (the only metres ↔ cells converter).
         carrot_xy: (2,) ego-frame carrot (:func:`~creste_lab.planning.global_planner.carrot`), metres.
-        discount: per-metre discount γ in (0, 1].
-        goal_weight: weight of the end-to-carrot distance, 1/m.
+        discount: per-metre discount γ in (0, 1] (default: ``config``'s).
+        goal_weight: weight of the end-to-carrot distance, 1/m (default: ``config``'s).
         lethal: optional (H, W) bool mask of cells the robot must not touch.
-        footprint_radius_m: robot radius for the lethal check, metres.
-        unknown_cost: cost of samples outside the grid, in [0, 1].
+        footprint_radius_m: robot radius for the lethal check, metres (default: ``config``'s).
+        unknown_cost: cost of samples outside the grid, in [0, 1] (default: ``config``'s).
         normalise: divide the discounted sum by the sum of the discount weights.
         truncate_at_lethal: cut arcs at their first lethal contact instead of rejecting them.
         min_free_length_m: shortest free part of a feasible truncated arc, metres.
         free_path_weight: weight of the normalised lost length of a truncated arc.
+        config: the planner settings the four weights above default to (default: ``ArcPlannerConfig()``).
 
     Returns:
         :class:`ArcScores`.
@@ -313,6 +324,8 @@ def score_arcs(
         TypeError: on a non-float cost map.
     """
     cost, c, lethal = _check_inputs(cost_map, grid, carrot_xy, lethal)
+    discount, goal_weight, footprint_radius_m, unknown_cost = _weights(config, discount, goal_weight, footprint_radius_m,
+                                                                       unknown_cost)  # fmt: skip
     if not 0 < discount <= 1 or goal_weight < 0 or footprint_radius_m < 0 or not 0 <= unknown_cost <= 1:
         raise ValueError(
             "score_arcs: need 0 < discount <= 1, goal_weight >= 0, footprint_radius_m >= 0, unknown_cost in [0, 1]"
@@ -358,15 +371,18 @@ def score_arcs_reference(
     grid: BevGrid,
     carrot_xy: np.ndarray,
     *,
-    discount: float = _D.discount,
-    goal_weight: float = _D.goal_weight,
+    discount: float | None = None,
+    goal_weight: float | None = None,
     lethal: np.ndarray | None = None,
-    footprint_radius_m: float = _D.footprint_radius_m,
-    unknown_cost: float = _D.unknown_cost,
+    footprint_radius_m: float | None = None,
+    unknown_cost: float | None = None,
     normalise: bool = True,
+    config: ArcPlannerConfig | None = None,
 ) -> ArcScores:
     """Slow, loop-based :func:`score_arcs` (same contract), kept to test the fast one against."""
     cost, c, lethal = _check_inputs(cost_map, grid, carrot_xy, lethal)
+    discount, goal_weight, footprint_radius_m, unknown_cost = _weights(config, discount, goal_weight, footprint_radius_m,
+                                                                       unknown_cost)  # fmt: skip
     H, W = grid.shape
     res = grid.resolution_m
     lethal_xy = grid.cell_to_world(np.argwhere(lethal)) if lethal is not None else np.zeros((0, 2))

@@ -436,10 +436,8 @@ def plan_step(
         w = math.copysign(config.rotate_speed_rps, bearing) if v == 0.0 else 0.0
         return NavCommand(v, w, "rotate", None, 0.0, c)
     arcs = make_arcs(config.arcs) if arcs is None else arcs
-    a = config.arcs
     scores = score_arcs(
-        cost_map.cost, arcs, cost_map.grid, c, discount=a.discount, goal_weight=a.goal_weight,
-        lethal=cost_map.lethal, footprint_radius_m=a.footprint_radius_m, unknown_cost=a.unknown_cost,
+        cost_map.cost, arcs, cost_map.grid, c, lethal=cost_map.lethal, config=config.arcs,
         truncate_at_lethal=config.truncate_at_lethal, min_free_length_m=config.min_free_length_m,
         free_path_weight=config.free_path_weight,
     )  # fmt: skip

@@ -108,7 +108,7 @@ def make_retrain(root: str | Path, sequence: str, *, preset: str = "lab", epochs
         model = train_reward_model(demos, irl, cfg.msfcn, generator=torch.Generator().manual_seed(seed), **cf.train_kwargs(),
                                    model=None if init is None else init()).model  # fmt: skip
         grid: BevGrid = demos.grid
-        fov = grid_fov(preset, grid)
+        fov = demos.spec.fov_mask()  # the reward grid's own FOV, as training masks it
         show = frame_features if frame_features is not None else world_features()
 
         def provider(frame: int) -> tuple[np.ndarray, BevGrid]:
@@ -119,9 +119,3 @@ def make_retrain(root: str | Path, sequence: str, *, preset: str = "lab", epochs
         return {name: provider}
 
     return retrain
-
-
-def grid_fov(preset: str, grid: BevGrid) -> np.ndarray:
-    """The preset's FOV trapezoid on a (reward) grid."""
-    b = get_preset(preset).bev
-    return grid.fov_mask(b.fov_deg, b.fov_near_m, b.fov_far_m)

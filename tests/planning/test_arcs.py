@@ -170,6 +170,18 @@ class TestScoreArcs:
         s = score_arcs(np.zeros(GRID.shape), arcs, GRID, np.array([2.0, 1.0]), goal_weight=0.5)
         np.testing.assert_allclose(s.goal_cost, 0.5 * np.linalg.norm(arcs.end_poses[:, :2] - [2.0, 1.0], axis=1))
 
+    def test_a_config_sets_the_weights_and_a_keyword_overrides_it(self, arcs):
+        cost = np.random.default_rng(3).uniform(0, 1, GRID.shape)
+        cfg = ArcPlannerConfig(discount=0.8, goal_weight=0.5, unknown_cost=0.2)
+        by_config = score_arcs(cost, arcs, GRID, CARROT_AHEAD, config=cfg)
+        by_hand = score_arcs(cost, arcs, GRID, CARROT_AHEAD, discount=0.8, goal_weight=0.5, unknown_cost=0.2)
+        np.testing.assert_array_equal(by_config.total, by_hand.total)
+        assert not np.allclose(by_config.total, score_arcs(cost, arcs, GRID, CARROT_AHEAD).total)
+        over = score_arcs(cost, arcs, GRID, CARROT_AHEAD, config=cfg, goal_weight=0.0)
+        np.testing.assert_array_equal(over.goal_cost, 0.0)
+        np.testing.assert_allclose(score_arcs_reference(cost, arcs, GRID, CARROT_AHEAD, config=cfg).total, by_config.total,
+                                   rtol=1e-9, atol=1e-12)  # fmt: skip
+
     @pytest.mark.parametrize(
         ("grid", "radius", "density"),
         [
