@@ -159,3 +159,13 @@ def test_command_teacher_scale_reaches_the_label_config(monkeypatch, small, tmp_
     assert dataclasses.replace(seen["cfg"], teacher_scale=1.0) == label_config("lab")
     labels(small, out=tmp_path / "l", progress=False)
     assert seen["cfg"] is None  # the preset's settings
+
+
+def test_label_config_refuses_a_preset_it_has_no_settings_for():
+    import dataclasses as dc
+
+    from creste_lab.config import get_preset
+
+    assert label_config("paper").pca_components == 128 and label_config("lab").pca_components == 64
+    with pytest.raises(ValueError, match="no label settings for preset 'campus'"):
+        label_config(dc.replace(get_preset("lab"), name="campus"))
