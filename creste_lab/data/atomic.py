@@ -241,20 +241,25 @@ def _json_default(obj: Any) -> Any:
         return obj.tolist()
     if isinstance(obj, Path):
         return str(obj)
+    if type(obj).__module__ == "torch" and hasattr(obj, "tolist"):  # a tensor, without importing torch here
+        return obj.tolist()
     raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
 
 
-def atomic_save_json(path: str | os.PathLike[str], obj: Mapping[str, Any] | list[Any] | Any, *, indent: int = 2) -> Path:
-    """Atomically write ``obj`` as UTF-8 JSON (numpy scalars/arrays and paths converted).
+def atomic_save_json(path: str | os.PathLike[str], obj: Mapping[str, Any] | list[Any] | Any, *, indent: int = 2,
+                     sort_keys: bool = True) -> Path:  # fmt: skip
+    """Atomically write ``obj`` as UTF-8 JSON (numpy and torch scalars, arrays and paths converted): the project's one
+    JSON writer.
 
     The object is serialised before anything touches the disk, so an unserialisable object leaves
-    no file at all. NaN and infinity are rejected because they are not JSON.
+    no file at all. NaN and infinity are rejected because they are not JSON. ``sort_keys=False`` keeps the
+    insertion order (a file people read, such as a provenance record).
 
     Raises:
         TypeError: an object JSON can't represent.
         ValueError: NaN or infinity.
     """
-    text = json.dumps(obj, indent=indent, sort_keys=True, allow_nan=False, default=_json_default, ensure_ascii=False)
+    text = json.dumps(obj, indent=indent, sort_keys=sort_keys, allow_nan=False, default=_json_default, ensure_ascii=False)
     return atomic_write_text(path, text + "\n")
 
 

@@ -18,7 +18,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save
 
 from creste_lab.config import PipelineConfig
-from creste_lab.data.atomic import atomic_write_bytes, atomic_write_text
+from creste_lab.data.atomic import atomic_save_json, atomic_write_bytes
 from creste_lab.encoder.config import EncoderConfig
 from creste_lab.encoder.model import CresteEncoder, feature_p2p
 from creste_lab.types import Calibration
@@ -63,7 +63,7 @@ def export_encoder(model: CresteEncoder, pipeline: PipelineConfig, out_dir: str 
     rec = {"export_version": EXPORT_VERSION, "encoder_config": model.cfg.to_dict(), "pipeline": pipeline.to_dict(),
            "contract": input_contract(model, pipeline, calib),
            "dropped": [] if keep_sem else ["rgbd.semantic_head (distillation only)"]}  # fmt: skip
-    atomic_write_text(out / "contract.json", json.dumps(rec, indent=1) + "\n")
+    atomic_save_json(out / "contract.json", rec, indent=1, sort_keys=False)
     return out
 
 

@@ -30,7 +30,7 @@ import torch
 import torch.distributed as dist
 from tqdm.auto import tqdm
 
-from creste_lab.data.atomic import atomic_write_bytes, atomic_write_text
+from creste_lab.data.atomic import atomic_save_json, atomic_write_bytes
 from creste_lab.encoder.export import load_safetensors
 from creste_lab.encoder.losses import depth_ce_loss, depth_l1_loss, distill_loss, dynamic_ce_loss, dynamic_class_weights, elevation_loss, supcon_loss
 from creste_lab.encoder.model import CresteEncoder
@@ -168,7 +168,7 @@ def save_checkpoint(out_dir: str | Path, model: CresteEncoder, opt: torch.optim.
     atomic_write_bytes(po, save(flat) if flat else save({"_empty": torch.zeros(1)}))
     rec = {"stage": stage, "epoch": epoch, "global_step": global_step, "lr": opt.param_groups[0]["lr"], "scheduler": sched.state_dict(),
            "param_groups": osd["param_groups"], "config": model.cfg.to_dict(), "model_file": pm.name, "optim_file": po.name, **(extra or {})}  # fmt: skip
-    atomic_write_text(pj, json.dumps(rec, indent=1, default=float) + "\n")
+    atomic_save_json(pj, rec, indent=1, sort_keys=False)
     return pj
 
 

@@ -39,7 +39,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from creste_lab.config import PipelineConfig, get_preset
-from creste_lab.data.atomic import atomic_write_bytes
+from creste_lab.data.atomic import atomic_save_json, atomic_write_bytes
 from creste_lab.data.coda import CodaDataset
 from creste_lab.data.npz import load_npz, npz_bytes
 from creste_lab.data.samples import OUTPUTS_ROOT, is_sample_root
@@ -208,7 +208,7 @@ def _check_config(layout: LabelLayout, record: dict) -> None:
                 f"{layout.root} holds labels made with another configuration ({path}); choose another output folder or delete it"
             )
     else:
-        atomic_write_bytes(path, (json.dumps(record, indent=1, sort_keys=True) + "\n").encode())
+        atomic_save_json(path, record, indent=1)
 
 
 def write_labels(

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from safetensors.torch import save
 
-from creste_lab.data.atomic import atomic_save_json, atomic_write_bytes, atomic_write_text, file_sha256
+from creste_lab.data.atomic import atomic_save_json, atomic_write_bytes, file_sha256
 from creste_lab.encoder.export import load_safetensors
 from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
 
@@ -85,7 +85,7 @@ def update_lab_hashes(root: str | Path | None = None) -> Path:
     path = root / "provenance.json"
     rec = json.loads(path.read_text()) if path.is_file() else {}
     rec["sha256"] = lab_weight_hashes(root)
-    return atomic_write_text(path, json.dumps(rec, indent=1, ensure_ascii=False) + "\n")
+    return atomic_save_json(path, rec, indent=1, sort_keys=False)
 
 
 def _check_hashes(root: Path, part: str) -> None:

@@ -33,7 +33,7 @@ from tqdm.auto import tqdm
 
 from creste_lab import __version__
 from creste_lab.config import PipelineConfig, get_preset
-from creste_lab.data.atomic import atomic_write_bytes, file_sha256
+from creste_lab.data.atomic import atomic_save_json, atomic_write_bytes, file_sha256
 from creste_lab.data.coda import CodaDataset, CodaWriter
 from creste_lab.data.npz import npz_bytes
 from creste_lab.geometry import intrinsics_from_fov, se3_inverse
@@ -273,7 +273,7 @@ def generate_sequence(spec: GenerateSpec, out_root: str | Path, *, progress: boo
     atomic_write_bytes(gt / "expert.npz", npz_bytes({"xy_m": drive.expert_xy, "cost": np.array(drive.expert_cost),
                                                       "start_xy": drive.start_xy, "goal_xy": drive.goal_xy,
                                                       "poses_xyyaw": drive.poses_xyyaw, "timestamps_s": drive.timestamps_s}))  # fmt: skip
-    atomic_write_bytes(gt / "agents.json", (json.dumps(drive.agents.state_dict(), indent=1, sort_keys=True) + "\n").encode())
+    atomic_save_json(gt / "agents.json", drive.agents.state_dict(), indent=1)
     for k in tqdm(range(spec.num_frames), desc=f"render {spec.area}/{seq}", disable=not progress or None):
         frame, lid, cam = render_frame(drive, k, calib, gps[k])
         writer.write_frame(frame, raw_points=lid.sweep, image_format=spec.image_format)
@@ -290,7 +290,7 @@ def generate_sequence(spec: GenerateSpec, out_root: str | Path, *, progress: boo
         "files": {str(p.relative_to(root)): {"sha256": file_sha256(p), "bytes": p.stat().st_size} for p in files},
     }
     path = root / "manifest.json"
-    atomic_write_bytes(path, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
+    atomic_save_json(path, manifest, indent=1)
     log.info("generated %d frames of %s/%s into %s", spec.num_frames, spec.area, seq, root)
     return path
 
