@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 
+import numpy as np
 import torch
 from timing import median_time_s
 
@@ -22,9 +24,6 @@ from creste_lab.encoder.config import encoder_config
 from creste_lab.encoder.model import CresteEncoder, feature_p2p
 from creste_lab.geometry import T_CAM_FROM_ROBOT_AXES, intrinsics_from_fov, rot_y, se3
 from creste_lab.types import Calibration
-
-import dataclasses
-import numpy as np
 
 
 def _calib(pc) -> Calibration:

@@ -169,12 +169,12 @@ def evaluate(variant: str, calibration: int, every: int) -> dict:
 
     import numpy as np
 
+    from creste_lab.data.groundtruth import load_ground_truth
     from creste_lab.data.samples import SAMPLE_SEQUENCE, sample_root
     from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
     from creste_lab.runtime.runner import PathGuidance
     from creste_lab.runtime.sources import coda_frames
     from creste_lab.runtime.weights import lab_weights
-    from creste_lab.data.groundtruth import load_ground_truth
 
     fp32 = CrestePipeline.from_exports(lab_weights("encoder"), lab_weights("reward"), RuntimeConfig(precision="fp32"))
     cal = sample_calibration_frames(calibration)

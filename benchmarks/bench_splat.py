@@ -22,6 +22,7 @@ import multiprocessing as mp
 import time
 from collections.abc import Callable
 
+import numpy as np
 import torch
 from timing import median_time_s
 
@@ -37,8 +38,6 @@ from creste_lab.encoder.splat import (
     soft_splat,
 )
 from creste_lab.geometry import T_CAM_FROM_ROBOT_AXES, intrinsics_from_fov, pixel_to_lidar_matrix, rot_y, se3
-
-import numpy as np
 
 
 def _setup():

@@ -29,17 +29,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from creste_lab.commands.reward import _heldout_annotations
 from creste_lab.config import get_preset
 from creste_lab.reward.active import phase1_irl, run_active_learning
-from creste_lab.reward.annotator import WorldAnnotator
 from creste_lab.reward.annotations import AnnotationStore
-from creste_lab.commands.reward import _heldout_annotations
+from creste_lab.reward.annotator import WorldAnnotator
 from creste_lab.reward.config import get_reward_preset, reward_grid
-from creste_lab.sim.demos import build_demo_set, cached_world
 from creste_lab.reward.evaluate import cost_ranking, evaluate_reward, oracle_reward
 from creste_lab.reward.msfcn import MultiScaleFCN
 from creste_lab.reward.train import load_checkpoint, predict_reward, train_reward_model
 from creste_lab.sim.areas import area_names
+from creste_lab.sim.demos import build_demo_set, cached_world
 
 
 def _cpu() -> str:

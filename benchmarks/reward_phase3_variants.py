@@ -46,10 +46,10 @@ from creste_lab.reward.annotator import SimulatedAnnotator, WorldAnnotator
 from creste_lab.reward.bev_inputs import STATIC_CLASSES
 from creste_lab.reward.config import AnnotatorConfig, get_reward_preset, reward_grid
 from creste_lab.reward.demos import ego_to_world
-from creste_lab.sim.demos import build_demo_set, cached_world
 from creste_lab.reward.evaluate import path_deviation, planned_paths
 from creste_lab.reward.train import load_checkpoint, predict_reward, train_reward_model
 from creste_lab.sim.areas import area_names
+from creste_lab.sim.demos import build_demo_set, cached_world
 
 
 def _rho_s_shares(visits: torch.Tensor, has: torch.Tensor, features: torch.Tensor, fov: np.ndarray) -> dict:

@@ -71,8 +71,8 @@ def _models(preset: str, frame):
     pc = get_preset(preset)
     if preset == "lab":
         try:
-            from creste_lab.runtime.weights import lab_weights
             from creste_lab.reward.train import load_checkpoint
+            from creste_lab.runtime.weights import lab_weights
 
             enc, contract = load_exported(lab_weights("encoder"))
             return enc, contract, load_checkpoint(lab_weights("reward")), pc, "shipped lab weights"

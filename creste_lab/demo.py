@@ -289,12 +289,12 @@ def _mission_stage(root: Path, seq: str, pipe, out: Path, length_m: float, figs:
     import matplotlib.pyplot as plt
 
     from creste_lab.data.coda import CodaDataset
+    from creste_lab.eval.closed_loop import SensorLoopCost
     from creste_lab.eval.costs import AgentObstacles
     from creste_lab.eval.metrics import mission_metrics
     from creste_lab.eval.mission import MissionConfig, RouteProgress, mission_from_route, run_mission
     from creste_lab.eval.plots import plot_mission_map
     from creste_lab.eval.sensor_geometry import LidarGeometryCost
-    from creste_lab.eval.closed_loop import SensorLoopCost
     from creste_lab.sim.generate import GenerateSpec, plan_drive
 
     ds = CodaDataset(root)

@@ -262,12 +262,12 @@ class BevGrid:
 
     @property
     def x_min_m(self) -> float:
-        """x of the bottom edge of the last row."""
+        """X of the bottom edge of the last row."""
         return self.x_max_m - self.rows * self.resolution_m
 
     @property
     def y_min_m(self) -> float:
-        """y of the right edge of the last column."""
+        """Y of the right edge of the last column."""
         return self.y_max_m - self.cols * self.resolution_m
 
     @property

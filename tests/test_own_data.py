@@ -96,7 +96,12 @@ def test_train_label_retrain_and_run_without_ground_truth(recorded, tmp_path):
     from creste_lab.reward.demos import rasterise_path, sequence_demo_set
     from creste_lab.reward.train import load_checkpoint, predict_reward
     from creste_lab.runtime import CrestePipeline, RuntimeConfig
-    from creste_lab.runtime.weights import distill_runtime_reward, encoder_window_features, lab_weights, train_runtime_reward
+    from creste_lab.runtime.weights import (
+        distill_runtime_reward,
+        encoder_window_features,
+        lab_weights,
+        train_runtime_reward,
+    )
     from creste_lab.viz.drawing import save_drawn_counterfactual
 
     pairs = [(recorded, SAMPLE_SEQUENCE)]

@@ -25,6 +25,7 @@ def depth_ce_loss(logits: Tensor, depth_label_m: Tensor, bins: DepthBins, pixel_
     Args:
         logits: (B, D, h, w) depth logits.
         depth_label_m: (B, h, w) dense depth label, metres (0 / out of range = ignored).
+        bins: the depth bins the logits are over.
         pixel_weight: optional (B, h, w) weights ≥ 0: the weighted mean over the labelled pixels
             (``None``: the plain mean).
     """
@@ -64,6 +65,9 @@ def sample_instance_pixels(labels: Tensor, max_per_instance: int, generator: tor
 
     Args:
         labels: (M,) int64 instance ids, 0 = ignore.
+        max_per_instance: the most pixels kept per instance.
+        generator: randomness of the draw.
+
     Returns:
         (K,) int64 indices into ``labels``.
     """
@@ -99,6 +103,9 @@ def supcon_loss(embedding: Tensor, labels: Tensor, valid: Tensor | None = None, 
         embedding: (B, E, rows, cols).
         labels: (B, rows, cols) int64 instance ids, 0 = empty.
         valid: optional (B, rows, cols) or (rows, cols) bool mask (e.g. the FOV).
+        temperature: T of the logits.
+        max_per_instance: the most pixels per instance (:func:`sample_instance_pixels`).
+        generator: randomness of that draw.
     """
     B, E = embedding.shape[:2]
     lab = labels.long().clone()
@@ -164,6 +171,7 @@ def elevation_loss(pred: Tensor, elevation: Tensor, beta: float = 0.2) -> Tensor
     Args:
         pred: (B, 2, rows, cols) predicted (min z, height).
         elevation: (B, 2, rows, cols) label (min z, max z), +inf where unknown.
+        beta: the smooth-L1 transition, metres.
     """
     target = torch.stack([elevation[:, 0], elevation[:, 1] - elevation[:, 0]], 1)
     valid = torch.isfinite(elevation).all(1, keepdim=True).expand_as(target)

@@ -26,7 +26,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from creste_lab.encoder.config import EncoderConfig
-from creste_lab.encoder.efficientnet import EfficientNet, load_trunk_weights, lite0_weights_path, preprocess_rgb
+from creste_lab.encoder.efficientnet import EfficientNet, lite0_weights_path, load_trunk_weights, preprocess_rgb
 
 __all__ = ["RgbdOutput", "RgbdEncoder", "InputError", "check_rgbd_inputs"]
 

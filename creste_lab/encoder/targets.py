@@ -215,8 +215,8 @@ class GroundTruthLabels(_Base):
         key = (sequence, frame)
         if key in self._cache:
             return self._cache[key]
-        from creste_lab.data.groundtruth import bev_layer
         from creste_lab.data.classes import DYNAMIC_CLASSES
+        from creste_lab.data.groundtruth import bev_layer
 
         gt = self._world(sequence)
         fr = self.ds.frame(sequence, frame)
@@ -314,6 +314,7 @@ class TeacherFrom:
         self.ds = getattr(base, "ds", None)
 
     def keys(self) -> list[tuple[str, int]]:
+        """The (sequence, frame) samples both sources have."""
         return list(self._keys)
 
     def load(self, sequence: str, frame: int) -> EncoderSample:

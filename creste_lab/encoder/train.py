@@ -32,7 +32,15 @@ from tqdm.auto import tqdm
 
 from creste_lab.data.atomic import atomic_save_json, atomic_write_bytes
 from creste_lab.encoder.export import load_safetensors
-from creste_lab.encoder.losses import depth_ce_loss, depth_l1_loss, distill_loss, dynamic_ce_loss, dynamic_class_weights, elevation_loss, supcon_loss
+from creste_lab.encoder.losses import (
+    depth_ce_loss,
+    depth_l1_loss,
+    distill_loss,
+    dynamic_ce_loss,
+    dynamic_class_weights,
+    elevation_loss,
+    supcon_loss,
+)
 from creste_lab.encoder.model import CresteEncoder
 from creste_lab.encoder.targets import LabelSource, collate
 

@@ -231,8 +231,8 @@ def _sequence_cells(root, sequence: str, spec, maps, *, every: int, desc: str, p
     from tqdm.auto import tqdm
 
     from creste_lab.data.coda import CodaDataset
-    from creste_lab.reward.bev_inputs import world_bev_terrain
     from creste_lab.data.groundtruth import load_ground_truth
+    from creste_lab.reward.bev_inputs import world_bev_terrain
 
     ds = CodaDataset(root)
     world = load_ground_truth(root, sequence).world
@@ -354,7 +354,9 @@ def student_semantic_bev(model, rgb: Tensor, depth_m: Tensor, p2p: Tensor) -> Te
     Args:
         model: a :class:`~creste_lab.encoder.model.CresteEncoder` with its semantic head (a training run, not an
             export, which drops the head).
-        rgb, depth_m, p2p: the model's inputs (``CrestePipeline.preprocess``).
+        rgb: the model's image input (``CrestePipeline.preprocess``).
+        depth_m: its sparse depth input.
+        p2p: its feature pixel to LiDAR-frame ray table.
 
     Returns:
         (B, K, rows, cols) mean semantic feature per cell (0 where no point lands).

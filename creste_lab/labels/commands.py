@@ -54,8 +54,8 @@ def labels(
     """
     from contextlib import nullcontext
 
-    from creste_lab.data.atomic import created_dir_cleanup
     from creste_lab.config import get_preset
+    from creste_lab.data.atomic import created_dir_cleanup
     from creste_lab.labels.pipeline import label_config
     from creste_lab.labels.writer import default_label_dir, parse_shard, write_labels
 

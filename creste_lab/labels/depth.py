@@ -178,7 +178,7 @@ def joint_bilateral_fill(
         raise ValueError(
             f"joint_bilateral_fill: need depth (H, W) and image (H, W, 3) of the same size, got {d.shape} and {img.shape}"
         )
-    I = img.astype(np.float32)
+    im = img.astype(np.float32)
     valid = d > 0
     num = np.zeros(d.shape, np.float64)
     den = np.zeros(d.shape, np.float64)
@@ -189,8 +189,8 @@ def joint_bilateral_fill(
             ws = np.exp(-(dy * dy + dx * dx) / (2 * sigma_space**2))
             oy, ox = dy * dilation, dx * dilation
             dn = _shift(d, oy, ox)
-            In = _shift(I, oy, ox, fill=-1e4)
-            wc = np.exp(-((In - I) ** 2).sum(-1) / (2 * sigma_color**2))
+            In = _shift(im, oy, ox, fill=-1e4)
+            wc = np.exp(-((In - im) ** 2).sum(-1) / (2 * sigma_color**2))
             w = ws * wc * (dn > 0)
             num += w * dn
             den += w

@@ -143,6 +143,7 @@ def fit_linear_probe(features: list[np.ndarray], targets: list[np.ndarray], *, l
     Args:
         features: per image (H, W, C) features resized to the label grid.
         targets: per image (H, W) float targets (1 vehicle, 0 other; NaN ignored).
+        l2: the ridge penalty.
     """
     X = np.concatenate([f.reshape(-1, f.shape[-1]) for f in features]).astype(np.float64)
     y = np.concatenate([t.ravel() for t in targets]).astype(np.float64)

@@ -73,10 +73,10 @@ class MachineInfo:
 
 
 def parse_cpuinfo(text: str) -> tuple[str, frozenset[str]]:
-    """The CPU model name and flags of a ``/proc/cpuinfo`` text (its first processor).
+    r"""The CPU model name and flags of a ``/proc/cpuinfo`` text (its first processor).
 
     Example:
-        >>> model, flags = parse_cpuinfo("model name\\t: AMD EPYC\\nflags\\t\\t: fpu avx2\\n")
+        >>> model, flags = parse_cpuinfo("model name\t: AMD EPYC\nflags\t\t: fpu avx2\n")
         >>> model, sorted(flags)
         ('AMD EPYC', ['avx2', 'fpu'])
     """

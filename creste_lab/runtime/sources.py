@@ -18,7 +18,6 @@ import logging
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Union
 
 from creste_lab.data.coda import CodaDataset
 from creste_lab.types import SensorFrame
@@ -42,7 +41,7 @@ class Skipped:
     """What was wrong, in words."""
 
 
-SourceItem = Union[SensorFrame, Skipped]
+SourceItem = SensorFrame | Skipped
 """What a source yields."""
 
 

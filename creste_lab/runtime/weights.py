@@ -326,6 +326,13 @@ def score_rewards(encoder_dir: str | Path, rewards: dict[str, str | Path], pairs
     ``cost_within_6m`` for the arc planner's reach).
 
     Args:
+        encoder_dir: the encoder export whose ``y_bev`` the rewards read.
+        rewards: ``{name: reward checkpoint folder}``.
+        pairs: ``(root, sequence)`` generated sequences to score on (they need ground truth).
+        store_dir: where the held-out candidates' labels are written.
+        preset: reward preset.
+        every: a window starts at every ``every``-th frame.
+        seed: seed of the candidates.
         teachers: reward checkpoints on the ground-truth BEV, scored on the same windows' ground truth
             (``heldout_teacher_{name}``), for comparison.
 

@@ -138,11 +138,10 @@ def animate_replay_command(
 
 def _area_world(name: str, seed: int, resolution_m: float):
     """The world of area ``name`` as ``creste-lab evaluate`` builds it, or None (with a note) if it is not an area."""
+    from creste_lab.eval.commands import LONG_MISSION_AREA
     from creste_lab.osm import read_osm
     from creste_lab.sim.areas import AREAS
     from creste_lab.sim.world import build_world
-
-    from creste_lab.eval.commands import LONG_MISSION_AREA
 
     # The long mission's area is 700 m (400 m in fast runs: the same place, so the bigger map covers it).
     area = LONG_MISSION_AREA if name == LONG_MISSION_AREA.name else AREAS.get(name)

@@ -90,8 +90,8 @@ def make_retrain(root: str | Path, sequence: str, *, preset: str = "lab", epochs
     @functools.cache
     def world_features() -> Callable[[int], torch.Tensor]:
         """``frame → (C, H, W)`` ground-truth structured BEV at the frame's pose (the default display input)."""
-        from creste_lab.reward.bev_inputs import world_bev_features
         from creste_lab.data.groundtruth import load_ground_truth
+        from creste_lab.reward.bev_inputs import world_bev_features
 
         gt, traj = load_ground_truth(root, sequence), CodaDataset(root).poses(sequence)
         return lambda frame: torch.as_tensor(world_bev_features(gt.world, np.r_[traj.xyz_m[frame, :2], traj.yaw_rad[frame]], spec.grid))

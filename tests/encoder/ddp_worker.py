@@ -10,7 +10,6 @@ import torch.distributed as dist
 
 sys.path.insert(0, str(Path(__file__).parent))
 from conftest import SyntheticLabels, tiny_encoder_config, tiny_pipeline  # noqa: E402
-
 from creste_lab.encoder.model import CresteEncoder  # noqa: E402
 from creste_lab.encoder.train import train_stage  # noqa: E402
 

@@ -15,7 +15,13 @@ from creste_lab.encoder.evaluate import sample_metrics
 from creste_lab.encoder.losses import dynamic_ce_loss, dynamic_class_weights
 from creste_lab.encoder.model import CresteEncoder
 from creste_lab.encoder.targets import TeacherFrom, collate
-from creste_lab.encoder.train import compute_losses, dynamic_label_counts, latest_checkpoint, resolve_dynamic_weights, train_stage
+from creste_lab.encoder.train import (
+    compute_losses,
+    dynamic_label_counts,
+    latest_checkpoint,
+    resolve_dynamic_weights,
+    train_stage,
+)
 
 from .conftest import SyntheticLabels, tiny_encoder_config, tiny_pipeline
 

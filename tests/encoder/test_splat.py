@@ -7,6 +7,8 @@ import math
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from creste_lab.encoder.splat import (
     DepthBins,
@@ -22,7 +24,7 @@ from creste_lab.encoder.splat import (
     soft_splat,
     soft_splat_reference,
 )
-from creste_lab.geometry import BevGrid, T_CAM_FROM_ROBOT_AXES, intrinsics_from_fov, pixel_to_lidar_matrix, rot_y, se3
+from creste_lab.geometry import T_CAM_FROM_ROBOT_AXES, BevGrid, intrinsics_from_fov, pixel_to_lidar_matrix, rot_y, se3
 
 GRID = BevGrid.centred(8, 8, 0.5)  # x, y in [-2, 2) m
 BINS = DepthBins(0.3, 3.5, 6)
@@ -223,9 +225,6 @@ class TestDepthBins:
     def test_exception(self):
         with pytest.raises(ValueError):
             DepthBins(2.0, 1.0, 8)
-
-
-from hypothesis import given, settings, strategies as st  # noqa: E402
 
 
 @settings(max_examples=25, deadline=None)

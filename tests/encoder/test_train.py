@@ -13,8 +13,8 @@ import pytest
 import torch
 
 from creste_lab.encoder.model import CresteEncoder
-from creste_lab.encoder.train import compute_losses, latest_checkpoint, train_stage
 from creste_lab.encoder.targets import collate
+from creste_lab.encoder.train import compute_losses, latest_checkpoint, train_stage
 
 from .conftest import SyntheticLabels, tiny_encoder_config, tiny_pipeline
 

@@ -47,9 +47,9 @@ def test_every_method_shares_the_lidar_obstacle_check(street):
 
 def test_the_encoder_in_the_loop_shares_the_lidar_obstacle_check(street):
     """``creste_sensors``: rendered sensors through the shipped exported chain, with the shared check's lethal mask."""
+    from creste_lab.eval.closed_loop import SensorLoopCost
     from creste_lab.eval.commands import SensorChain
     from creste_lab.eval.costs import SimFrame
-    from creste_lab.eval.closed_loop import SensorLoopCost
     from creste_lab.runtime.weights import lab_weights
 
     grid = get_preset("lab").bev.grid

@@ -23,11 +23,11 @@ import numpy as np
 import pytest
 import torch
 
+from creste_lab.data.groundtruth import WorldCrop
 from creste_lab.geometry import BevGrid, RasterGrid
 from creste_lab.reward.bev_inputs import world_bev_cost, world_bev_features
 from creste_lab.reward.config import RewardGridSpec
 from creste_lab.reward.demos import DemoSet, DemoWindow, in_grid_prefix, path_cells, rasterise_path
-from creste_lab.data.groundtruth import WorldCrop
 from creste_lab.sim.scene import Terrain
 
 

@@ -8,8 +8,8 @@ import math
 
 import pytest
 
-from creste_lab.reward.annotations import AnnotationStore
 from creste_lab.commands.reward import counterfactuals, eval_reward, train_reward
+from creste_lab.reward.annotations import AnnotationStore
 from creste_lab.reward.train import load_checkpoint
 
 

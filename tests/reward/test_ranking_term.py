@@ -9,9 +9,14 @@ import numpy as np
 import pytest
 import torch
 
-from creste_lab.reward.annotator import WorldAnnotator
-from creste_lab.reward.active import counterfactual_inputs, counterfactual_paths, counterfactual_visits, run_active_learning
+from creste_lab.reward.active import (
+    counterfactual_inputs,
+    counterfactual_paths,
+    counterfactual_visits,
+    run_active_learning,
+)
 from creste_lab.reward.annotations import BAD, GOOD, Annotation, AnnotationStore
+from creste_lab.reward.annotator import WorldAnnotator
 from creste_lab.reward.config import IrlConfig, MsfcnConfig, get_reward_preset
 from creste_lab.reward.irl import counterfactual_ranking_loss
 from creste_lab.reward.train import train_reward_model

@@ -10,7 +10,6 @@ import pytest
 import torch
 from torch import nn
 
-from creste_lab.reward.annotator import WorldAnnotator
 from creste_lab.reward.active import (
     annotate_policy_paths,
     annotate_windows,
@@ -19,6 +18,7 @@ from creste_lab.reward.active import (
     select_for_annotation,
 )
 from creste_lab.reward.annotations import BAD, GOOD, Annotation, AnnotationStore
+from creste_lab.reward.annotator import WorldAnnotator
 from creste_lab.reward.config import REWARD_PRESETS, IrlConfig, MsfcnConfig, RewardConfig, get_reward_preset
 from creste_lab.reward.evaluate import evaluate_reward, oracle_reward, path_score
 from creste_lab.reward.msfcn import MultiScaleFCN

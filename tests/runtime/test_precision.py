@@ -8,9 +8,9 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from creste_lab.data.samples import sample_root
 from creste_lab.runtime import CrestePipeline, RuntimeConfig, coda_frames
 from creste_lab.runtime import precision as P
-from creste_lab.data.samples import sample_root
 
 AMD = P.MachineInfo("AMD EPYC", frozenset({"avx", "avx2", "fma"}), "AVX2")
 AMX = P.MachineInfo("Intel Xeon Platinum 8480+", frozenset({"avx2", "avx512f", "avx512_bf16", "amx_tile", "amx_bf16"}), "AVX512")

@@ -17,13 +17,21 @@ from creste_lab.data.samples import SAMPLE_SEQUENCE, sample_root
 from creste_lab.encoder.export import load_exported
 from creste_lab.encoder.model import feature_p2p
 from creste_lab.encoder.targets import sparse_depth_image
+from creste_lab.eval.closed_loop import warp_cost_map
 from creste_lab.planning.navigator import plan_step, reward_to_cost
 from creste_lab.reward.bev_inputs import reward_input_from_bev
 from creste_lab.reward.config import reward_grid
 from creste_lab.reward.train import load_checkpoint
-from creste_lab.runtime import ContractError, CrestePipeline, PathGuidance, RuntimeConfig, Skipped, coda_frames, run_stream
+from creste_lab.runtime import (
+    ContractError,
+    CrestePipeline,
+    PathGuidance,
+    RuntimeConfig,
+    Skipped,
+    coda_frames,
+    run_stream,
+)
 from creste_lab.runtime.bag import BagError, bag_frames, write_bag
-from creste_lab.eval.closed_loop import warp_cost_map
 from creste_lab.runtime.contract import check_frame
 from creste_lab.types import Calibration, SensorFrame
 
@@ -247,9 +255,9 @@ def test_warp_cost_map_round_trip():
 
 def test_sensor_loop_cost_takes_the_lethal_mask_from_shared_obstacles(pipe):
     """With ``obstacles`` the lethal mask is the shared check's on every tick; the cost stays the chain's."""
+    from creste_lab.eval.closed_loop import SensorLoopCost
     from creste_lab.eval.costs import SimFrame
     from creste_lab.planning.navigator import CostMap
-    from creste_lab.eval.closed_loop import SensorLoopCost
 
     g = pipe.spec.grid
     rng = np.random.default_rng(0)

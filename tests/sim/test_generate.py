@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from creste_lab.data.coda import CodaDataset
+from creste_lab.data.groundtruth import bev_layer, load_ground_truth
 from creste_lab.data.samples import SAMPLE_SEQUENCE, sample_root
 from creste_lab.geometry import project_lidar_to_image, transform_points
 from creste_lab.sim.generate import GENERATOR_VERSION, GenerateSpec, generate_sequence, verify_manifest
-from creste_lab.data.groundtruth import bev_layer, load_ground_truth
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,13 @@ import pytest
 
 from creste_lab.data.samples import sample_root
 from creste_lab.reward.annotations import BAD, GOOD, AnnotationStore
-from creste_lab.viz.drawing import CounterfactualDraft, DrawingError, ray_ground, save_drawn_counterfactual, smooth_through
+from creste_lab.viz.drawing import (
+    CounterfactualDraft,
+    DrawingError,
+    ray_ground,
+    save_drawn_counterfactual,
+    smooth_through,
+)
 from creste_lab.viz.inspector import Inspector
 
 FRAME = 30
