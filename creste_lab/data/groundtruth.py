@@ -28,7 +28,10 @@ _LAYERS = ("terrain", "instance", "ground_m", "height_m", "overhang_lo_m", "over
 class RasterLayers(Protocol):
     """Aligned world-frame rasters with a nearest-cell lookup: the embedded world, or a :class:`WorldCrop`."""
 
-    grid: RasterGrid
+    @property
+    def grid(self) -> RasterGrid:
+        """Geometry shared by every layer (world frame)."""
+        ...
 
     def sample(self, layer: str, xy_m: np.ndarray, fill: float = np.nan) -> np.ndarray:
         """Values of ``layer`` (``"terrain"``, ``"cost"``, ``"ground_m"`` …) at (..., 2) world points."""
