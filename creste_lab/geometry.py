@@ -165,9 +165,9 @@ def rot_to_quat(R: np.ndarray) -> np.ndarray:
     else:
         s = math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2
         q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
-    q = np.asarray(q)
-    q /= np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
+    qa = np.asarray(q)
+    qa /= np.linalg.norm(qa)
+    return qa if qa[0] >= 0 else -qa
 
 
 # --------------------------------------------------------------------------------------------
@@ -458,9 +458,9 @@ def project_lidar_to_image(
     first = np.ones(len(order), dtype=bool)
     first[1:] = pix_sorted[1:] != pix_sorted[:-1]
     winners = idx[order[first]]
-    depth = np.zeros(height_px * width_px, dtype=np.float32)
-    depth[pix_sorted[first]] = z[winners]
-    depth = depth.reshape(height_px, width_px)
+    flat = np.zeros(height_px * width_px, dtype=np.float32)
+    flat[pix_sorted[first]] = z[winners]
+    depth = flat.reshape(height_px, width_px)
     kept = np.zeros(len(pts), dtype=bool)
     kept[winners] = True
     if occlusion_window_px > 0 and len(winners):

@@ -230,7 +230,7 @@ def atomic_save_npz(path: str | os.PathLike[str], *, compressed: bool = False, *
         raise ValueError("atomic_save_npz: give at least one array as a keyword argument")
     save = np.savez_compressed if compressed else np.savez
     with atomic_write(path, "wb") as f:
-        save(f, **{k: np.asanyarray(v) for k, v in arrays.items()})
+        save(f, **{k: np.asanyarray(v) for k, v in arrays.items()})  # type: ignore[arg-type]  # names, not flags
     return Path(path)
 
 

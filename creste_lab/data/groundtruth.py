@@ -151,10 +151,10 @@ def bev_layer(world: RasterLayers, layer: str, T_world_ego: np.ndarray, grid: Be
         raise ValueError(f"bev_layer: reduce must be 'centre', 'max' or 'min', got {reduce!r}")
     k = max(1, int(round(grid.resolution_m / world.grid.resolution_m)))
     offs = (np.arange(k) + 0.5) / k - 0.5
-    out = None
+    pick = np.maximum if reduce == "max" else np.minimum
+    out = world.sample(layer, ego_to_world_xy(T_world_ego, centres + offs[0] * grid.resolution_m), fill=fill)
     for ox in offs:
         for oy in offs:
             pts = centres + np.array([ox, oy]) * grid.resolution_m
-            v = world.sample(layer, ego_to_world_xy(T_world_ego, pts), fill=fill)
-            out = v if out is None else (np.maximum(out, v) if reduce == "max" else np.minimum(out, v))
+            out = pick(out, world.sample(layer, ego_to_world_xy(T_world_ego, pts), fill=fill))
     return out

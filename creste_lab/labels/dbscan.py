@@ -38,7 +38,7 @@ def _renumber(labels: np.ndarray) -> np.ndarray:
     if not m.any():
         return out
     ids = labels[m]
-    first = {}
+    first: dict[int, int] = {}
     for i, c in zip(np.flatnonzero(m), ids):
         if c not in first:
             first[c] = len(first)
@@ -112,12 +112,12 @@ def dbscan_reference(points: np.ndarray, eps: float, min_samples: int) -> np.nda
             for r in np.flatnonzero(nb[q] & core):
                 if labels[r] < 0:
                     labels[r] = c
-                    stack.append(r)
+                    stack.append(int(r))
         c += 1
-    for i in np.flatnonzero(~core):
-        cand = np.flatnonzero(nb[i] & core)
+    for b in np.flatnonzero(~core):
+        cand = np.flatnonzero(nb[b] & core)
         if len(cand):
-            labels[i] = labels[cand[np.argmin(D[i, cand])]]
+            labels[b] = labels[cand[np.argmin(D[b, cand])]]
     return _renumber(labels)
 
 

@@ -131,8 +131,10 @@ def zod_frames(limit: int | None = None) -> list[ZodFrame]:
     out = []
     for c in cams[:limit]:
         ann = c.parent.parent / "annotation_fusion" / c.name
-        img = cv2.cvtColor(cv2.imread(str(c), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-        lab = cv2.imread(str(ann), cv2.IMREAD_UNCHANGED)
+        bgr, lab = cv2.imread(str(c), cv2.IMREAD_COLOR), cv2.imread(str(ann), cv2.IMREAD_UNCHANGED)
+        if bgr is None or lab is None:
+            raise FileNotFoundError(f"ZOD sample: cannot read {c if bgr is None else ann}")
+        img = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         out.append(ZodFrame(c.stem, img, lab))
     return out
 

@@ -569,7 +569,7 @@ def dynamic_instances(
     proj = project_lidar_to_image(q, calib.K, calib.T_rect_lidar, H, W, occlusion_window_px=2) if len(q) else None
     masks: list[tuple[np.ndarray, int]] = []  # (bool over q, class)
     boxes = np.zeros((0, 4))
-    if cfg.use_people_detector and len(q):
+    if cfg.use_people_detector and proj is not None:
         boxes = detect_people(img)
         if len(boxes):
             seg = source.box_masks(img, boxes) if source is not None else [_box_mask(b, H, W) for b in boxes]

@@ -386,7 +386,8 @@ def onnx_backbone_tokens(
 
         del model.graph.output[:]
         model.graph.output.append(onnx.helper.make_tensor_value_info(name, onnx.TensorProto.FLOAT, None))
-        return np.asarray(ReferenceEvaluator(model).run([name], {"input_image": np.asarray(x, np.float32)})[0])
+        outs = ReferenceEvaluator(model).run([name], {"input_image": np.asarray(x, np.float32)})
+        return np.asarray(outs[0])  # type: ignore[index]  # a list of outputs (onnx's stubs say a dict)
     if engine != "onnxruntime":
         raise ValueError(f"engine must be 'onnxruntime' or 'reference', got {engine!r}")
     import onnxruntime as ort

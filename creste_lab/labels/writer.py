@@ -29,6 +29,7 @@ shard gets there first.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 from collections.abc import Callable, Sequence
@@ -211,6 +212,11 @@ def _check_config(layout: LabelLayout, record: dict) -> None:
         atomic_save_json(path, record, indent=1)
 
 
+def _frame_and_image(run, seq: str, j: int):
+    """Keyframe ``j`` of ``seq``: its sensor frame and image labels (what ``bev_labels`` accumulates)."""
+    return run.frame(seq, j), run.image(seq, j)
+
+
 def write_labels(
     root: str | Path,
     *,
@@ -290,13 +296,13 @@ def write_labels(
     log.info("labels: shard %d/%d has %d keyframes, %d to do, into %s", i, n, len(mine), len(todo), layout.root)
     stride = cfg.keyframe_stride
     for seq, k in tqdm(todo, desc=f"labels {i}/{n}", disable=not progress or None):
-        kf = set(keyframes(ds.frames(seq), stride))
-        static_w = [k + j * stride for j in range(cfg.static_horizon) if k + j * stride in kf]
+        kf_set = set(keyframes(ds.frames(seq), stride))
+        static_w = [k + j * stride for j in range(cfg.static_horizon) if k + j * stride in kf_set]
         elev_w = [
-            k + j * stride for j in range(-cfg.elevation_horizon, cfg.elevation_horizon + 1) if k + j * stride in kf
+            k + j * stride for j in range(-cfg.elevation_horizon, cfg.elevation_horizon + 1) if k + j * stride in kf_set
         ]
         ref = run.frame(seq, k)
-        bev = bev_labels(ref, run.grid, cfg, lambda j, s=seq: (run.frame(s, j), run.image(s, j)), static_w, elev_w)
+        bev = bev_labels(ref, run.grid, cfg, functools.partial(_frame_and_image, run, seq), static_w, elev_w)
         il = run.image(seq, k)
         H, W = ref.calib.height_px, ref.calib.width_px
         arrays = {

@@ -350,7 +350,7 @@ def score_arcs(
         first = np.where(any_hit, hits.argmax(1), S)  # samples [0, first) are free
         free = np.where(first > 0, arcs.s_m[np.arange(N), np.maximum(first - 1, 0)], 0.0)
         if not truncate_at_lethal:
-            feasible = ~any_hit
+            feasible = np.logical_not(any_hit)
         else:
             feasible = (first > 0) & (free >= min_free_length_m - 1e-9)
             cut = np.flatnonzero(any_hit & (first > 0))

@@ -389,7 +389,7 @@ def _astar(graph: WalkGraph, s: EdgeSnap, g: EdgeSnap) -> tuple[list[Any], float
         return math.hypot(x - gx, y - gy)
 
     goal_links = {g.u: g.t * g.edge_length_m, g.v: (1.0 - g.t) * g.edge_length_m}
-    start_links = [(s.u, s.t * s.edge_length_m), (s.v, (1.0 - s.t) * s.edge_length_m)]
+    start_links: list[tuple[Any, float]] = [(s.u, s.t * s.edge_length_m), (s.v, (1.0 - s.t) * s.edge_length_m)]
     if {s.u, s.v} == {g.u, g.v}:
         # Both on one edge: the direct stretch along it is a candidate too.
         tg = g.t if g.u == s.u else 1.0 - g.t

@@ -292,9 +292,9 @@ def _image(msg) -> np.ndarray:
 
 def _points(msg) -> np.ndarray:
     names = {f.name: f for f in msg.fields}
-    for n in ("x", "y", "z"):
-        if n not in names or names[n].datatype != 7:
-            raise BagError(f"PointCloud2: field {n!r} missing or not float32")
+    for axis in ("x", "y", "z"):
+        if axis not in names or names[axis].datatype != 7:
+            raise BagError(f"PointCloud2: field {axis!r} missing or not float32")
     step, n = int(msg.point_step), int(msg.width) * int(msg.height)
     used = [c for c in ("x", "y", "z", "intensity") if c in names]
     for c in used:

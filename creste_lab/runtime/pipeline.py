@@ -218,7 +218,7 @@ class CrestePipeline:
         if config.compile:
             # In place (``nn.Module.compile``): the CNN trunk and the reward; the splat's sparse ops stay eager.
             try:
-                self.encoder.rgbd.compile()
+                self.encoder.rgbd.compile()  # type: ignore[union-attr, operator]  # an nn.Module submodule
                 if self.reward_net is not None:
                     self.reward_net.compile()
             except Exception as e:  # pragma: no cover - depends on the toolchain
@@ -230,9 +230,9 @@ class CrestePipeline:
         """Run with ``precision`` and memory format from now on (models converted in place)."""
         self.config = dataclasses.replace(self.config, precision=precision, channels_last=channels_last)
         fmt = torch.channels_last if channels_last else torch.contiguous_format
-        self.encoder.to(memory_format=fmt)
+        self.encoder.to(memory_format=fmt)  # type: ignore[call-overload]  # Module.to takes memory_format (torch's stubs omit it)
         if self.reward_net is not None:
-            self.reward_net.to(memory_format=fmt)
+            self.reward_net.to(memory_format=fmt)  # type: ignore[call-overload]
 
     def _probe_key(self) -> tuple:
         """What a probe's timing depends on besides the machine: the input size and every parameter's shape."""

@@ -80,7 +80,7 @@ def parse_cpuinfo(text: str) -> tuple[str, frozenset[str]]:
         >>> model, sorted(flags)
         ('AMD EPYC', ['avx2', 'fpu'])
     """
-    model, flags = "unknown", frozenset()
+    model, flags = "unknown", frozenset[str]()
     for line in text.splitlines():
         key, _, value = line.partition(":")
         key = key.strip()

@@ -29,7 +29,7 @@ import functools
 import json
 import logging
 import shutil
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -225,7 +225,7 @@ def train_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str 
 
 
 def distill_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str | Path, str]], out_dir: str | Path,
-                           teachers: dict[str, str | Path], *, preset: str = "lab", every: int = 2, seed: int = 0,
+                           teachers: Mapping[str, str | Path], *, preset: str = "lab", every: int = 2, seed: int = 0,
                            config=None, heldout: Sequence[tuple[str | Path, str]] = (), progress: bool = True) -> dict:  # fmt: skip
     """Distil teacher rewards (trained on the structured ground-truth BEV) into rewards on the encoder's output.
 
@@ -315,9 +315,9 @@ def _ground_truth_twin(demos, worlds: dict[str, object]):
     return dataclasses.replace(demos, features=torch.stack(feats))
 
 
-def score_rewards(encoder_dir: str | Path, rewards: dict[str, str | Path], pairs: Sequence[tuple[str | Path, str]],
+def score_rewards(encoder_dir: str | Path, rewards: Mapping[str, str | Path], pairs: Sequence[tuple[str | Path, str]],
                   store_dir: str | Path, *, preset: str = "lab", every: int = 2, seed: int = 0,
-                  teachers: dict[str, str | Path] | None = None) -> dict:  # fmt: skip
+                  teachers: Mapping[str, str | Path] | None = None) -> dict:  # fmt: skip
     """Held-out metrics of reward checkpoints on the encoder's output, with counterfactuals to rank.
 
     Every held-out window gets counterfactual candidates labelled by the simulated operator (stored in
