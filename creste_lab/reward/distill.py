@@ -100,4 +100,5 @@ def distill_reward(student: DemoSet, target: Tensor, msfcn: MsfcnConfig, cfg: Di
     bar.close()
     model.eval()
     model.cost_calibration = calibrate_cost(model, student)
+    model.grid = student.grid
     return TrainResult(model, history)

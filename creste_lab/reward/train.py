@@ -27,6 +27,7 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from creste_lab.data.atomic import atomic_save_json, atomic_write_bytes, atomic_write_text
+from creste_lab.geometry import BevGrid
 from creste_lab.reward.config import IrlConfig, MsfcnConfig
 from creste_lab.reward.demos import DemoSet
 from creste_lab.reward.irl import irl_step
@@ -180,6 +181,7 @@ def train_reward_model(
     bar.close()
     model.eval()
     model.cost_calibration = calibrate_cost(model, demos, encoder=encoder)
+    model.grid = demos.grid
     if out_dir is not None:
         save_checkpoint(model, Path(out_dir), extra={"irl": irl.__dict__, "epochs_done": irl.epochs})
     return TrainResult(model, history)
@@ -276,10 +278,12 @@ def _write_metrics(path: Path, history: list[dict[str, float]]) -> None:
     atomic_write_text(path, buf.getvalue())
 
 
-def save_checkpoint(model: MultiScaleFCN, out_dir: Path, *, extra: dict | None = None) -> Path:
+def save_checkpoint(model: MultiScaleFCN, out_dir: Path, *, extra: dict | None = None, grid: BevGrid | None = None) -> Path:
     """Write ``reward.safetensors`` (weights and BN buffers) and ``reward.json`` (architecture + ``extra``).
 
-    Both writes are atomic; the JSON is written last, so a readable JSON implies complete weights.
+    Both writes are atomic; the JSON is written last, so a readable JSON implies complete weights. ``grid`` (default:
+    the model's ``grid`` attribute, set by :func:`load_checkpoint` and training) is the reward grid the network was
+    trained on; the runtime refuses a checkpoint whose grid differs from its own.
 
     Returns:
         The JSON path.
@@ -288,8 +292,10 @@ def save_checkpoint(model: MultiScaleFCN, out_dir: Path, *, extra: dict | None =
     out_dir.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
     atomic_write_bytes(out_dir / "reward.safetensors", st_save(state))
+    grid = grid if grid is not None else getattr(model, "grid", None)
     meta = {"format": CHECKPOINT_FORMAT, "in_channels": model.in_channels, "msfcn": model.config.__dict__,
-            "cost_calibration": getattr(model, "cost_calibration", None), "extra": extra or {}}  # fmt: skip
+            "cost_calibration": getattr(model, "cost_calibration", None), "extra": extra or {},
+            "grid": None if grid is None else dataclasses.asdict(grid)}  # fmt: skip
     return atomic_save_json(out_dir / "reward.json", json.loads(json.dumps(meta, default=_jsonable)))
 
 
@@ -305,7 +311,8 @@ def load_checkpoint(out_dir: Path) -> MultiScaleFCN:
     """Rebuild a reward network from :func:`save_checkpoint` output (in eval mode).
 
     The fixed cost range of :func:`calibrate_cost` is set as ``model.cost_calibration`` (None for a
-    checkpoint written before it existed: the navigator then falls back to per-frame min–max).
+    checkpoint written before it existed: the navigator then falls back to per-frame min–max), and the reward grid
+    it was trained on as ``model.grid`` (None for a checkpoint that does not record it).
 
     Raises:
         FileNotFoundError: if a file is missing.
@@ -322,6 +329,7 @@ def load_checkpoint(out_dir: Path) -> MultiScaleFCN:
     model.load_state_dict(st_load((out_dir / "reward.safetensors").read_bytes()))
     cal = meta.get("cost_calibration")
     model.cost_calibration = None if cal is None else (float(cal[0]), float(cal[1]))
+    model.grid = None if meta.get("grid") is None else BevGrid(**meta["grid"])
     return model.eval()
 
 

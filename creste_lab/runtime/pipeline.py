@@ -199,6 +199,10 @@ class CrestePipeline:
                 f"the reward network reads {reward.in_channels} channels but the encoder's y_bev has {n_out} "
                 f"({contract['outputs']['y_bev'][0]}…): train the reward on this encoder's output"
             )
+        trained_on = getattr(reward, "grid", None)
+        if reward is not None and trained_on is not None and trained_on != self.spec.grid:
+            raise ValueError(f"the reward network was trained on the grid {trained_on} but this pipeline's reward grid is "
+                             f"{self.spec.grid} (preset {pipeline.name!r}): train the reward on this encoder's output")
         self.encoder = encoder.eval().to(self.device)
         self.reward_net = None if reward is None else reward.eval().to(self.device)
         self.fov = self.spec.fov_mask()

@@ -351,3 +351,18 @@ def test_runtime_obstacle_height_is_the_embedded_operators():
     from creste_lab.sim.cost import OBSTACLE_HEIGHT_M
 
     assert RuntimeConfig().obstacle_min_m == OBSTACLE_MIN_M == OBSTACLE_HEIGHT_M  # the runtime's own default, kept equal
+
+
+def test_a_reward_checkpoint_records_its_grid_and_the_pipeline_refuses_another(exports, tmp_path):
+    from creste_lab.geometry import BevGrid
+    from creste_lab.reward.train import save_checkpoint
+
+    reward = load_checkpoint(exports[1])
+    spec = reward_grid(CrestePipeline.from_exports(*exports, RuntimeConfig(precision="fp32")).pipeline.bev)
+    save_checkpoint(reward, tmp_path / "same", grid=spec.grid)
+    assert load_checkpoint(tmp_path / "same").grid == spec.grid
+    CrestePipeline.from_exports(exports[0], tmp_path / "same", RuntimeConfig(precision="fp32"))  # loads
+    other = BevGrid(spec.grid.rows, spec.grid.cols, 0.1, spec.grid.x_max_m / 2, spec.grid.y_max_m / 2)
+    save_checkpoint(reward, tmp_path / "other", grid=other)
+    with pytest.raises(ValueError, match="trained on the grid .* but this pipeline's reward grid"):
+        CrestePipeline.from_exports(exports[0], tmp_path / "other", RuntimeConfig(precision="fp32"))
