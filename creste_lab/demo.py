@@ -394,7 +394,6 @@ def run_demo(out_dir: str | Path = "creste_lab_outputs/demo", *, data_root: str 
     enc_dir = lab_weights("encoder") if needs_weights else None
     rew = {"shipped (no CF)": lab_weights("reward_nocf"), "shipped (CF)": lab_weights("reward")} if needs_weights else {}
     lab_dir = None
-    pipe = None
     for st in stages:
         t0 = time.perf_counter()
         log.info("demo: stage %s", st)
@@ -409,13 +408,14 @@ def run_demo(out_dir: str | Path = "creste_lab_outputs/demo", *, data_root: str 
         elif st == "reward":
             _reward_stage(root, seq, enc_dir, rew, out, quick, figs, summary)
         elif st == "runtime":
-            pipe = _runtime_stage(root, seq, enc_dir, rew["shipped (CF)"], out, 12 if quick else len(frames), figs, summary, files)
+            _runtime_stage(root, seq, enc_dir, rew["shipped (CF)"], out, 12 if quick else len(frames), figs, summary, files)
         elif st == "mission":
-            if pipe is None:
-                from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
+            from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
 
-                pipe = CrestePipeline.from_exports(enc_dir, rew["shipped (CF)"], RuntimeConfig(precision="auto"))
-            _mission_stage(root, seq, pipe, out, 12.0 if quick else 60.0, figs, summary)
+            # fp32, not the runtime stage's "auto": which precision wins the start-up timing depends on the CPU and on
+            # its load, and the mission's outcome must not (bf16 and fp32 cost maps differ in the last bits)
+            mission_pipe = CrestePipeline.from_exports(enc_dir, rew["shipped (CF)"], RuntimeConfig(precision="fp32"))
+            _mission_stage(root, seq, mission_pipe, out, 12.0 if quick else 60.0, figs, summary)
         else:
             raise ValueError(f"run_demo: unknown stage {st!r}")
         timing[st] = time.perf_counter() - t0
