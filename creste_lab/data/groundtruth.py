@@ -48,27 +48,29 @@ def sample_layer(grid: RasterGrid, arr: np.ndarray, xy_m: np.ndarray, fill: floa
 
 @dataclass(frozen=True)
 class WorldCrop:
-    """The world rasters around one sequence's route, as stored in ``sim_gt/{seq}/world.npz``."""
+    """Aligned world-frame rasters of the static scene: a sequence's crop as stored in ``sim_gt/{seq}/world.npz``, and
+    the part of the embedded world (``sim.scene.World``, which adds appearance and map geometry) that ground truth
+    reads."""
 
     grid: RasterGrid
-    """Geometry of the crop (world frame)."""
+    """Raster geometry shared by every layer (world frame)."""
     terrain: np.ndarray
-    """(ny, nx) uint8 class."""
+    """(ny, nx) uint8 :class:`~creste_lab.data.classes.Terrain` of the top surface."""
     instance: np.ndarray
-    """(ny, nx) int32 instance id."""
+    """(ny, nx) int32 instance id (0 = none): each building, object and terrain patch has one."""
     ground_m: np.ndarray
-    """(ny, nx) float32 ground height."""
+    """(ny, nx) float32 ground surface height (curbs raise sidewalks; objects excluded), metres."""
     height_m: np.ndarray
-    """(ny, nx) float32 top of the solid column."""
+    """(ny, nx) float32 top of the solid column (ground where free, object top where occupied)."""
     overhang_lo_m: np.ndarray
-    """(ny, nx) float32 canopy bottom (+inf where none)."""
+    """(ny, nx) float32 bottom of a floating slab (tree canopy); +inf where none."""
     overhang_hi_m: np.ndarray
-    """(ny, nx) float32 canopy top (+inf where none)."""
+    """(ny, nx) float32 top of the floating slab; +inf where none."""
     cost: np.ndarray
-    """(ny, nx) float32 hidden operator cost per metre (+inf lethal)."""
+    """(ny, nx) float32 hidden operator cost per metre driven; +inf is lethal."""
 
     def sample(self, layer: str, xy_m: np.ndarray, fill: float = np.nan) -> np.ndarray:
-        """Nearest-cell lookup at (..., 2) world points; ``fill`` outside the crop."""
+        """Nearest-cell lookup of a layer at (..., 2) world points; ``fill`` outside the raster."""
         return sample_layer(self.grid, getattr(self, layer), xy_m, fill)
 
 

@@ -14,9 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from creste_lab.data.classes import DYNAMIC_CLASSES, Terrain
-from creste_lab.data.groundtruth import sample_layer
+from creste_lab.data.groundtruth import WorldCrop
 from creste_lab.geo import GeoFrame
-from creste_lab.geometry import RasterGrid
 
 __all__ = ["Terrain", "AreaStyle", "StaticObject", "AgentBox", "World", "DYNAMIC_CLASSES"]
 
@@ -76,8 +75,10 @@ class AgentBox:
 
 
 @dataclass(frozen=True)
-class World:
-    """The static scene of one area, as aligned north-up rasters in the world frame (x east, y north)."""
+class World(WorldCrop):
+    """The static scene of one area, as aligned north-up rasters in the world frame (x east, y north): the ground-truth
+    layers of :class:`~creste_lab.data.groundtruth.WorldCrop` (grid, terrain, instance, heights, overhangs, hidden
+    cost) plus what only the renderer and the route sampler need."""
 
     name: str
     """Area name, e.g. ``"kamppi"``."""
@@ -85,26 +86,10 @@ class World:
     """``"train"`` (in-distribution) or ``"heldout"``."""
     geo: GeoFrame
     """Geo-reference of the world frame."""
-    grid: RasterGrid
-    """Raster geometry shared by every layer."""
-    terrain: np.ndarray
-    """(ny, nx) uint8 :class:`Terrain` of the top surface."""
-    instance: np.ndarray
-    """(ny, nx) int32 instance id (0 = none): each building, object and terrain patch has one."""
-    ground_m: np.ndarray
-    """(ny, nx) float32 ground surface height (curbs raise sidewalks; objects excluded), metres."""
-    height_m: np.ndarray
-    """(ny, nx) float32 top of the solid column (ground where free, object top where occupied)."""
-    overhang_lo_m: np.ndarray
-    """(ny, nx) float32 bottom of a floating slab (tree canopy); +inf where none."""
-    overhang_hi_m: np.ndarray
-    """(ny, nx) float32 top of the floating slab; +inf where none."""
     albedo: np.ndarray
     """(ny, nx, 3) uint8 colour of the top surface (texture baked in)."""
     side_albedo: np.ndarray
     """(ny, nx, 3) uint8 colour of the column's vertical faces (walls, curb faces, trunks)."""
-    cost: np.ndarray
-    """(ny, nx) float32 hidden operator cost per metre driven; +inf is lethal."""
     style: AreaStyle
     """Lighting and palette."""
     objects: tuple[StaticObject, ...] = ()
@@ -129,6 +114,3 @@ class World:
         if self.split not in ("train", "heldout"):
             raise ValueError(f"World.split must be 'train' or 'heldout', got {self.split!r}")
 
-    def sample(self, layer: str, xy_m: np.ndarray, fill: float = np.nan) -> np.ndarray:
-        """Nearest-cell lookup of a layer at (..., 2) world points; ``fill`` outside the raster."""
-        return sample_layer(self.grid, getattr(self, layer), xy_m, fill)
