@@ -17,6 +17,7 @@ import torch
 from creste_lab.data.coda import CodaDataset
 from creste_lab.data.groundtruth import has_ground_truth
 from creste_lab.data.samples import SAMPLE_SEQUENCE, sample_root
+from creste_lab.polyline import arc_length_m
 
 CORE = ("labels", "encoder", "reward", "planning", "runtime", "data")
 PACKAGE = Path(__file__).resolve().parents[1] / "creste_lab"
@@ -82,7 +83,7 @@ def recorded(tmp_path_factory) -> Path:
 
 def _drawn_detour(expert: np.ndarray) -> np.ndarray:
     """What a person draws: the expert's first metre, then 2.5 m to the left of it, back by the end."""
-    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(expert, axis=0), axis=1))]
+    s = arc_length_m(expert)
     side = np.stack([-np.gradient(expert[:, 1]), np.gradient(expert[:, 0])], 1)
     side /= np.linalg.norm(side, axis=1, keepdims=True).clip(1e-9)
     bump = 2.5 * np.sin(np.pi * np.clip((s - 1.0) / max(s[-1] - 1.0, 1e-9), 0, 1))

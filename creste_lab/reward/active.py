@@ -113,20 +113,20 @@ def annotate_windows(
     Returns:
         Number of annotations written.
     """
-    written = waiting = 0
+    written, waiting = 0, []
     for k in np.asarray(indices, dtype=np.int64).tolist():
         w = demos.windows[k]
         if (w.sequence, w.frame) in store and not overwrite:
             continue
         if annotator is None:
-            waiting += 1
+            waiting.append((w.sequence, w.frame))
             continue
         cands = generate_counterfactuals(w.path_ego, rng, cfg.counterfactuals)
         store.save(annotator.annotate(w, cands))
         written += 1
     if waiting:
         logger.info("annotate_windows: %d selected windows have no labels and no annotator; label them in the viewer "
-                    "(first: %s)", waiting, [demos.key(k) for k in np.asarray(indices)[:3].tolist()])  # fmt: skip
+                    "(first: %s)", len(waiting), waiting[:3])  # fmt: skip
     return written
 
 

@@ -280,7 +280,7 @@ class DemoSet:
         if self.features.dtype not in (torch.float32, torch.float16):
             raise ValueError(f"DemoSet.features: expected float32 or float16, got {self.features.dtype}")
         for name in ("expert_visits", "cost"):
-            if getattr(self, name) is not None and tuple(getattr(self, name).shape) != (N, H, W):
+            if (name == "expert_visits" or self.cost is not None) and tuple(getattr(self, name).shape) != (N, H, W):
                 raise ValueError(f"DemoSet.{name}: expected ({N}, {H}, {W}), got {tuple(getattr(self, name).shape)}")
         for name in ("start_cells", "goal_cells"):
             if tuple(getattr(self, name).shape) != (N, 2):

@@ -41,6 +41,7 @@ import numpy as np
 
 from creste_lab.config import get_preset
 from creste_lab.data.coda import CodaDataset
+from creste_lab.data.groundtruth import bev_layer, has_ground_truth, load_ground_truth
 from creste_lab.data.samples import OUTPUTS_ROOT, is_sample_root
 from creste_lab.geometry import BevGrid, rot_to_quat, se3_inverse, transform_points
 from creste_lab.viz.drawing import CounterfactualDraft, DrawingError, append_trajectory, save_drawn_counterfactual
@@ -161,11 +162,7 @@ class Inspector:
         self.store = AnnotationStore(Path(store_root) if store_root is not None else default_store_root(self.root))
         self.annotator = annotator
         self.background = background
-        self.gt = None
-        if (self.root / "sim_gt" / self.sequence / "world.npz").is_file():
-            from creste_lab.data.groundtruth import load_ground_truth
-
-            self.gt = load_ground_truth(self.root, self.sequence)
+        self.gt = load_ground_truth(self.root, self.sequence) if has_ground_truth(self.root, self.sequence) else None
         self.layers: dict[str, BevLayer] = {}
         """name → layer, bottom to top (the order of the checkboxes and of the heights)."""
         if self.gt is not None:
@@ -223,8 +220,6 @@ class Inspector:
         return xy[: max(n, 1)]
 
     def _terrain_layer(self, frame: int) -> tuple[np.ndarray, BevGrid]:
-        from creste_lab.data.groundtruth import bev_layer
-
         terr = bev_layer(self.gt.world, "terrain", self.T_world_lidar(frame), self.grid, fill=0).astype(np.uint8)
         return terrain_to_rgb(terr), self.grid
 
