@@ -6,7 +6,7 @@
     creste-lab sim areas                        list the map areas
     creste-lab view [--data DIR]                the viser inspector: learned layers, slider, counterfactual drawing
     creste-lab labels [DIR]                     label every keyframe (depth, DINOv2 targets, instances, elevation)
-    creste-lab evaluate [--out-dir DIR]         closed-loop missions: Table I (areas) and Table III (long mission)
+    creste-lab evaluate [--out DIR]             closed-loop missions: Table I (areas) and Table III (long mission)
     creste-lab train-encoder --data D --out O   RGB-D encoder, lift-splat, BEV heads (stages 1-2; torchrun-ready)
     creste-lab train-reward [--annotations D]   MS-FCN reward by (counterfactual) MaxEnt IRL
     creste-lab counterfactuals [--checkpoint]   Phase II: roll out, select, generate and annotate candidates
@@ -106,7 +106,7 @@ def view(
 
 def labels(
     data: Annotated[Path | None, tyro.conf.Positional, tyro.conf.arg(metavar="DIR")] = None,
-    root: Path | None = None,
+    root: Annotated[Path | None, tyro.conf.arg(aliases=("--data",))] = None,
     preset: str = "lab",
     out: Path | None = None,
     shard: str = "0/1",
@@ -118,8 +118,8 @@ def labels(
     """Generate the label set of every keyframe (dense depth, DINOv2 PCA targets, instances, elevation); resumable.
 
     Args:
-        data: A CODa-layout folder, the same as --root (default: the bundled sample).
-        root: A CODa-layout folder (default: the bundled sample).
+        data: A CODa-layout folder, the same as --data / --root (default: the bundled sample).
+        root: A CODa-layout folder (default: the bundled sample); --data is the same option.
         preset: BEV/camera preset ('lab' or 'paper').
         out: Output folder (default: ROOT/creste_labels/PRESET; the sample's: creste_lab_outputs/labels/PRESET).
         shard: 'i/n' — this process labels every n-th keyframe starting at i.
@@ -222,7 +222,7 @@ COMMANDS: dict[str, Command] = {
     "demo": Command("creste_lab.cli", "demo", "out"),
     "view": Command("creste_lab.cli", "view"),
     "labels": Command("creste_lab.cli", "labels"),
-    "evaluate": Command("creste_lab.eval.commands", "evaluate", "out_dir"),
+    "evaluate": Command("creste_lab.eval.commands", "evaluate", "out"),
     "train-encoder": Command("creste_lab.encoder.commands", "train_encoder", "out", ("checkpoints/*.json",)),
     "train-reward": Command("creste_lab.commands.reward", "train_reward", "out", _RESUMABLE_REWARD),
     "counterfactuals": Command("creste_lab.commands.reward", "counterfactuals", "out", ("*/*.json",)),

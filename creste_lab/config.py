@@ -1,6 +1,7 @@
-"""Presets: every size, extent and rate of the pipeline lives in exactly one field here.
+"""The pipeline's sizes: every size, extent and rate of the sensors, rig and BEV grid lives in one field here.
 
-Two presets share one code path (``DESIGN.md`` §3):
+Two presets share one code path; their values are written in :mod:`creste_lab.presets`, one configuration tree per
+preset with the label, encoder and reward settings beside these:
 
 - ``paper``: the paper's sizes (512×612 RGB-D, 128-beam LiDAR, 256×256 BEV at 0.1 m).
 - ``lab``: the same stages scaled down so that the train → plan loop runs on a 2-core CPU
@@ -27,7 +28,6 @@ __all__ = [
     "BevConfig",
     "SimConfig",
     "PipelineConfig",
-    "PRESETS",
     "get_preset",
     "fast_mode",
 ]
@@ -181,28 +181,16 @@ class PipelineConfig:
         return cls(**kwargs)
 
 
-PRESETS: dict[str, PipelineConfig] = {
-    "paper": PipelineConfig(name="paper"),
-    "lab": PipelineConfig(
-        name="lab",
-        camera=CameraConfig(height_px=256, width_px=306),
-        lidar=LidarConfig(beams=32, columns=512),
-        bev=BevConfig(rows=128, cols=128, resolution_m=0.2),
-        sim=SimConfig(world_resolution_m=0.1),
-    ),
-}
-
-
 def get_preset(name: str) -> PipelineConfig:
-    """Return the preset called ``name``.
+    """The sensors, rig and grid of the preset called ``name`` (the ``pipeline`` branch of
+    :func:`creste_lab.presets.preset_config`, where every preset's values are written).
 
     Raises:
         ValueError: if ``name`` is not a preset; the message lists the valid names.
     """
-    try:
-        return PRESETS[name]
-    except KeyError:
-        raise ValueError(f"unknown preset {name!r}; valid presets: {sorted(PRESETS)}") from None
+    from creste_lab.presets import preset_config
+
+    return preset_config(name).pipeline
 
 
 def fast_mode() -> bool:

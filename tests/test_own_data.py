@@ -153,7 +153,7 @@ def test_train_label_retrain_and_run_without_ground_truth(recorded, tmp_path):
     assert np.mean(gaps) > 0.1 and sum(g > 0 for g in gaps) >= 3, gaps
 
     # 4. run: the deployed chain on the recorded folder with the retrained reward, guided by the recorded drive
-    run(source="coda", path=recorded, out=tmp_path / "run", reward=tmp_path / "second" / "reward", precision="fp32",
+    run(source="coda", data=recorded, out=tmp_path / "run", reward=tmp_path / "second" / "reward", precision="fp32",
         max_frames=6, progress=False)  # fmt: skip
     report = json.loads((tmp_path / "run" / "report.json").read_text())
     assert report["processed"] == 6 and not report["skipped"]

@@ -1,12 +1,14 @@
 """Artefact validation and presets."""
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 
-from creste_lab.config import PRESETS, PipelineConfig, fast_mode, get_preset
+from creste_lab.config import PipelineConfig, fast_mode, get_preset
 from creste_lab.geometry import intrinsics_from_fov, rot_z, se3
+from creste_lab.presets import PRESET_NAMES, PresetConfig, preset_config
 from creste_lab.types import Calibration, GpsFix, SensorFrame, Trajectory, check_array
 
 
@@ -88,7 +90,7 @@ class TestPresets:
         assert p.bev.grid.x_max_m == lab.bev.grid.x_max_m == 12.8  # same extent
 
     def test_round_trip_through_json(self):
-        for cfg in PRESETS.values():
+        for cfg in (get_preset(n) for n in PRESET_NAMES):
             assert PipelineConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
 
     def test_unknown(self):
@@ -110,3 +112,43 @@ def test_rectification_is_folded_into_the_projection_transform():
     p = np.array([0.3, -0.2, 2.0, 1.0])
     assert np.allclose(c.T_rect_lidar @ p, np.r_[R @ (c.T_cam_lidar @ p)[:3], 1.0])
     assert np.allclose(Calibration(c.K, 16, 8, c.T_cam_lidar).T_rect_lidar, c.T_cam_lidar)
+
+
+class TestPresetTree:
+    """One configuration tree per preset: every stage's settings come from it, and its derived fields agree."""
+
+    def test_every_stage_reads_its_branch(self):
+        from creste_lab.encoder.config import encoder_config
+        from creste_lab.labels.pipeline import label_config
+        from creste_lab.reward.config import get_reward_preset
+
+        for name in PRESET_NAMES:
+            tree = preset_config(name)
+            assert get_preset(name) is tree.pipeline
+            assert label_config(name) is tree.labels and label_config(tree.pipeline) is tree.labels
+            assert encoder_config(name) is tree.encoder and encoder_config(tree) is tree.encoder
+            assert get_reward_preset(name, quick=False) is tree.reward
+            assert encoder_config(name, "rgb").variant == "rgb" and encoder_config(name, "rgb").rgbd == tree.encoder.rgbd
+
+    def test_derived_fields_come_from_the_labels(self):
+        for name, (pca, stride) in {"paper": (128, 4), "lab": (64, 4)}.items():
+            tree = preset_config(name)
+            assert (tree.labels.pca_components, tree.labels.feature_downsample) == (pca, stride)
+            assert (tree.encoder.rgbd.teacher_channels, tree.encoder.rgbd.feature_downsample) == (pca, stride)
+
+    def test_a_tree_that_breaks_a_derived_field_fails_naming_it(self):
+        lab = preset_config("lab")
+        labels = dataclasses.replace(lab.labels, pca_components=32)
+        with pytest.raises(ValueError, match=r"teacher_channels = labels.pca_components \(got 64 and 32\)"):
+            lab.replace(labels=labels)
+        with pytest.raises(ValueError, match="different presets"):
+            lab.replace(reward=preset_config("paper").reward)
+
+    def test_round_trip_through_json(self):
+        for name in PRESET_NAMES:
+            tree = preset_config(name)
+            assert PresetConfig.from_dict(json.loads(json.dumps(tree.to_dict()))) == tree
+
+    def test_unknown_preset(self):
+        with pytest.raises(ValueError, match=r"unknown preset 'huge'; valid presets: \['lab', 'paper'\]"):
+            preset_config("huge")

@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
+
+import tyro
 
 __all__ = ["run", "train_runtime_weights"]
 
@@ -14,7 +16,7 @@ log = logging.getLogger(__name__)
 
 def run(
     source: Literal["coda", "bag", "live"] = "coda",
-    path: Path | None = None,
+    data: Annotated[Path | None, tyro.conf.arg(aliases=("--path",))] = None,
     out: Path = Path("creste_lab_outputs/run"),
     encoder: Path | None = None,
     reward: Path | None = None,
@@ -38,7 +40,7 @@ def run(
         source: ``coda`` (a CODa-layout folder; default the bundled sample), ``bag`` (a ROS1 ``.bag`` or
             ROS2 bag folder, topics of :class:`creste_lab.runtime.bag.BagTopics`) or ``live`` (the embedded
             world rendered on the fly).
-        path: the folder or bag (``coda``: default the bundled sample).
+        data: the folder or bag (``coda``: default the bundled sample; ``--path`` is the older name).
         out: output folder (``frames/``, ``commands.csv``, ``report.json``, ``run.mcap``).
         encoder: an encoder export folder (default: the shipped lab weights).
         reward: a reward checkpoint folder trained on that encoder (default: the shipped lab weights).
@@ -72,7 +74,7 @@ def run(
         from creste_lab.data.coda import CodaDataset
         from creste_lab.data.samples import sample_root
 
-        root = path or sample_root()
+        root = data or sample_root()
         ds = CodaDataset(root)
         seqs = sequences or ds.sequences()
         items = coda_frames(root, seqs)
@@ -87,10 +89,10 @@ def run(
     elif source == "bag":
         from creste_lab.runtime.bag import BagStats, bag_frames
 
-        if path is None:
-            raise SystemExit("creste-lab run --source bag needs --path BAG")
+        if data is None:
+            raise SystemExit("creste-lab run --source bag needs --data BAG")
         stats = BagStats()
-        items = bag_frames(path, stats=stats)
+        items = bag_frames(data, stats=stats)
     else:
         from creste_lab.sim.generate import GenerateSpec, live_frames, plan_drive
 

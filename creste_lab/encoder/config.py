@@ -13,8 +13,12 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from creste_lab.encoder.splat import DepthBins
+
+if TYPE_CHECKING:
+    from creste_lab.presets import PresetConfig
 
 __all__ = ["RgbdConfig", "SplatConfig", "BevBackboneConfig", "LossWeights", "TrainConfig", "EncoderConfig", "encoder_config", "VARIANTS", "DYNAMIC_WEIGHTINGS"]
 
@@ -229,17 +233,15 @@ class EncoderConfig:
         return dataclasses.replace(self, **changes)
 
 
-def encoder_config(preset: str, variant: str = "rgbd") -> EncoderConfig:
-    """The encoder settings of a pipeline preset: ``paper`` = the reference's sizes, ``lab`` = a 2-core CPU scale."""
-    if preset == "paper":
-        return EncoderConfig(preset="paper", variant=variant)
-    if preset == "lab":
-        return EncoderConfig(
-            preset="lab",
-            variant=variant,
-            rgbd=RgbdConfig(feature_channels=64, decoder_channels=96, depth_hidden=64, semantic_hidden=64, teacher_channels=64),
-            splat=SplatConfig(channels=32, height_embedding=16),
-            bev=BevBackboneConfig(widths=(32, 64, 128), decoder_channels=64, static_dim=32),
-            train=TrainConfig(batch_size=4, stage1_epochs=6, stage2_epochs=6, freeze_epochs=2, supcon_max_per_instance=200),
-        )
-    raise ValueError(f"encoder_config: unknown preset {preset!r}; valid presets: ['lab', 'paper']")
+def encoder_config(preset: str | PresetConfig, variant: str = "rgbd") -> EncoderConfig:
+    """The encoder settings of a preset (its name or a :class:`~creste_lab.presets.PresetConfig`): the ``encoder``
+    branch of :func:`creste_lab.presets.preset_config` (``paper`` = the reference's sizes, ``lab`` = a 2-core CPU
+    scale), with ``variant``.
+
+    Raises:
+        ValueError: an unknown preset or variant.
+    """
+    from creste_lab.presets import preset_config
+
+    cfg = preset_config(preset).encoder
+    return cfg if variant == cfg.variant else cfg.replace(variant=variant)

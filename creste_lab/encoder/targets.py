@@ -151,18 +151,22 @@ def dilate_dynamic(dynamic: Tensor, resolution_m: float, half_width_m: float = D
 
 
 class _Base:
-    def __init__(self, root: str | Path, pipeline: PipelineConfig, *, teacher_channels: int, feature_downsample: int = 4,
+    def __init__(self, root: str | Path, pipeline: PipelineConfig, *, teacher_channels: int, feature_downsample: int | None = None,
                  sequences: list[str] | None = None, frame_stride: int = 1, dynamic_dilation_m: float = DYNAMIC_DILATION_M) -> None:  # fmt: skip
         self.root = Path(root)
         self.dynamic_dilation_m = dynamic_dilation_m
         self.ds = CodaDataset(self.root)
         self.pipeline = pipeline
         self.K = teacher_channels
+        if feature_downsample is None:  # the preset's one value (the label targets' stride is the encoder's)
+            from creste_lab.presets import preset_config
+
+            feature_downsample = preset_config(pipeline.name).labels.feature_downsample
         self.down = feature_downsample
         seqs = sequences if sequences is not None else self.ds.sequences()
         self._keys = [(s, f) for s in seqs for f in self.ds.frames(s)[::frame_stride]]
         cam = pipeline.camera
-        self.h, self.w = cam.height_px // feature_downsample, cam.width_px // feature_downsample
+        self.h, self.w = cam.height_px // self.down, cam.width_px // self.down
         b = pipeline.bev
         self.fov = torch.from_numpy(b.grid.fov_mask(b.fov_deg, b.fov_near_m, b.fov_far_m))
 
@@ -191,7 +195,7 @@ ELEVATION_TOP_M = 2.0
 class GroundTruthLabels(_Base):
     """Targets from the embedded world's ground truth (see the module docstring). Samples are cached."""
 
-    def __init__(self, root: str | Path, pipeline: PipelineConfig, *, teacher_channels: int, feature_downsample: int = 4,
+    def __init__(self, root: str | Path, pipeline: PipelineConfig, *, teacher_channels: int, feature_downsample: int | None = None,
                  sequences: list[str] | None = None, frame_stride: int = 1, seed: int = 0, dynamic_dilation_m: float = DYNAMIC_DILATION_M) -> None:  # fmt: skip
         super().__init__(root, pipeline, teacher_channels=teacher_channels, feature_downsample=feature_downsample, sequences=sequences,
                          frame_stride=frame_stride, dynamic_dilation_m=dynamic_dilation_m)  # fmt: skip
@@ -260,7 +264,7 @@ class LabelSetLabels(_Base):
     """Targets from a label set written by :func:`creste_lab.labels.writer.write_labels` (keyframes only)."""
 
     def __init__(self, root: str | Path, labels_root: str | Path, pipeline: PipelineConfig, *, teacher_channels: int,
-                 feature_downsample: int = 4, sequences: list[str] | None = None, cache: bool = True,
+                 feature_downsample: int | None = None, sequences: list[str] | None = None, cache: bool = True,
                  dynamic_dilation_m: float = DYNAMIC_DILATION_M) -> None:  # fmt: skip
         super().__init__(root, pipeline, teacher_channels=teacher_channels, feature_downsample=feature_downsample, sequences=sequences,
                          dynamic_dilation_m=dynamic_dilation_m)  # fmt: skip

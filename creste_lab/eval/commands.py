@@ -56,8 +56,10 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
+import tyro
 
 from creste_lab.config import fast_mode, get_preset
 from creste_lab.data.atomic import atomic_save_json, atomic_write_bytes, atomic_write_text
@@ -502,7 +504,7 @@ _TABLE_NOTES = (
 
 
 def evaluate(
-    out_dir: Path = Path("creste_lab_outputs/evaluate"),
+    out: Annotated[Path, tyro.conf.arg(aliases=("--out-dir",))] = Path("creste_lab_outputs/evaluate"),
     areas: Sequence[str] = ("kamppi", "kluuvi", "kaisaniemi", "siltasaari"),
     methods: Sequence[str] = ALL_METHODS,
     seed: int = 0,
@@ -536,7 +538,7 @@ def evaluate(
     mission.
 
     Args:
-        out_dir: Folder for tables, figures, replays and summary.json.
+        out: Folder for tables, figures, replays and summary.json (``--out-dir`` is the older name).
         areas: Map areas (`creste-lab sim areas`); each one's split (train / heldout) labels its rows.
         methods: Any of geometric, geometric_ideal, oracle, oracle_ideal, creste_nocf, creste, creste_sensors
             (the encoder in the loop; ~9× the CPU of creste).
@@ -596,7 +598,7 @@ def evaluate(
         if key in methods and ckpt is not None:
             models[key] = _resolve(reward_loader)(Path(ckpt))
     return run_comparison(
-        out_dir, areas=areas, methods=methods, seed=seed, seeds=seeds, missions_per_area=missions_per_area,
+        out, areas=areas, methods=methods, seed=seed, seeds=seeds, missions_per_area=missions_per_area,
         mission_length_m=mission_length_m, long_mission=long_mission, long_mission_min_m=long_mission_min_m,
         long_mission_seeds=long_mission_seeds, world_resolution_m=world_resolution_m, preset=preset,
         goal_weight=goal_weight, preemptive_operator=preemptive_operator, workers=workers, n_boot=n_boot,

@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -26,6 +27,9 @@ from creste_lab.labels.depth import DepthConfig, accumulate_points, complete_dep
 from creste_lab.labels.instances import DynamicConfig, FeatureGeometrySegmenter, InstanceSource, dynamic_instances
 from creste_lab.labels.teacher import DinoTeacher, PcaBasis
 from creste_lab.types import SensorFrame
+
+if TYPE_CHECKING:
+    from creste_lab.presets import PresetConfig
 
 __all__ = [
     "BevLabels",
@@ -97,19 +101,17 @@ class LabelConfig:
         return dataclasses.asdict(self)
 
 
-def label_config(preset: PipelineConfig | str) -> LabelConfig:
-    """The label settings of a preset: ``paper`` uses the reference's sizes, ``lab`` scaled-down windows."""
-    from creste_lab.config import get_preset
+def label_config(preset: str | PipelineConfig | PresetConfig) -> LabelConfig:
+    """The label settings of a preset (its name, its :class:`~creste_lab.config.PipelineConfig` or its
+    :class:`~creste_lab.presets.PresetConfig`): the ``labels`` branch of :func:`creste_lab.presets.preset_config`
+    (``paper`` uses the reference's sizes, ``lab`` scaled-down windows).
 
-    cfg = get_preset(preset) if isinstance(preset, str) else preset
-    if cfg.name == "paper":
-        return LabelConfig(
-            depth=DepthConfig(accumulate_scans=50), pca_components=128, static_horizon=40, elevation_horizon=10
-        )
-    if cfg.name == "lab":
-        return LabelConfig(depth=DepthConfig(accumulate_scans=10), pca_components=64, static_horizon=8, elevation_horizon=4)
-    raise ValueError(f"label_config: no label settings for preset {cfg.name!r}; valid presets: ['lab', 'paper'] "
-                     "(a new preset needs its own entry here, it does not inherit another's)")
+    Raises:
+        ValueError: an unknown preset (a new preset needs its own tree; it does not inherit another's).
+    """
+    from creste_lab.presets import preset_config
+
+    return preset_config(preset.name if isinstance(preset, PipelineConfig) else preset).labels
 
 
 def frame_rng(seed: int, sequence: str, frame: int) -> np.random.Generator:

@@ -1,6 +1,6 @@
 """The simulated operator: labels counterfactual candidates from the embedded world's hidden cost.
 
-A candidate is **bad** (a counterfactual) when any of these holds (``DESIGN.md`` §5):
+A candidate is **bad** (a counterfactual) when any of these holds:
 
 - ``"road"`` — it touches road outside a crosswalk (:attr:`Terrain.ROAD`; crosswalks are their own class);
 - ``"lethal"`` — it touches a lethal cell (cost +inf: curbs, obstacles and their inflation) or leaves the raster;

@@ -1,9 +1,9 @@
 """Configuration of reward learning: the reward grid, the MS-FCN widths, IRL and counterfactual settings.
 
 Every constant of the reward stage lives in exactly one frozen dataclass field here, with its
-source (paper or reference code, reference §4–§5). :data:`REWARD_PRESETS` pairs each pipeline
-preset (``paper``, ``lab``) with its reward settings; :func:`reward_grid` is the single derivation of
-the reward/IRL grid from a preset's BEV grid.
+source (paper or reference code, reference §4–§5). :func:`get_reward_preset` gives each pipeline preset's
+(``paper``, ``lab``) reward settings, written in :mod:`creste_lab.presets`; :func:`reward_grid` is the single
+derivation of the reward/IRL grid from a preset's BEV grid.
 
 Example:
     >>> from creste_lab.config import get_preset
@@ -19,11 +19,15 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from creste_lab.config import BevConfig, fast_mode
 from creste_lab.geometry import BevGrid
+
+if TYPE_CHECKING:
+    from creste_lab.presets import PresetConfig
 
 __all__ = [
     "REWARD_RESOLUTION_M",
@@ -36,7 +40,6 @@ __all__ = [
     "AnnotatorConfig",
     "ActiveConfig",
     "RewardConfig",
-    "REWARD_PRESETS",
     "get_reward_preset",
 ]
 
@@ -299,7 +302,7 @@ class CounterfactualConfig:
 
 @dataclass(frozen=True)
 class AnnotatorConfig:
-    """The simulated operator that labels candidates from the hidden cost (``DESIGN.md`` §5)."""
+    """The simulated operator that labels candidates from the embedded world's hidden cost."""
 
     cost_ratio: float = 1.3
     """A candidate is bad when its true cost exceeds this × the expert's."""
@@ -406,46 +409,16 @@ def _tuples(v: object) -> object:
     return tuple(_tuples(x) for x in v) if isinstance(v, list) else v
 
 
-REWARD_PRESETS: dict[str, RewardConfig] = {
-    "paper": RewardConfig(preset="paper"),
-    "lab": RewardConfig(
-        preset="lab",
-        msfcn=MsfcnConfig(prepool=(32, 16), skip=(16, 8), trunk=(16, 16)),
-        irl=IrlConfig(epochs=4, lr=2e-3, cf_rank_weight=1.0, cf_rank_between_weight=1.0, cf_rank_temperature=0.3),
-        demos=DemoConfig(routes_per_area=25),
-        counterfactuals=CounterfactualConfig(offset_mean_m=2.0, offset_std_m=1.0),
-        annotator=AnnotatorConfig(offpath_run_m=5.0),
-        active=ActiveConfig(phase1_epochs=4, phase3_epochs=4, select_hausdorff_m=0.0, max_selected=400,
-                            reason_weights=(("costly", 0.25),), phase3_alpha=0.0),
-    ),
-}
-"""Reward settings per pipeline preset: ``paper`` = the paper's table, ``lab`` = narrower, 25 expert routes per
-training area (about 5,000 windows over the four training areas) for 4 epochs per phase, with wider
-counterfactuals (control points pushed by N(±2 m, 1 m), so they cross the curb into the road; the paper's
-N(±1 m, 0.5 m) mostly stays on the sidewalk and its grass verge), costly detours weighted 0.25 against road and
-lethal mistakes, and the 400 windows whose plan strays farthest annotated per round (not only those straying
-more than 1 m, which were 38–54 of ~820 and too few for Phase III to see the road in every run). Phase III
-learns from the labels through the per-trajectory ranking term (the expert above each rejected candidate, and
-a grass cut above a road crossing; ``cf_rank_weight = cf_rank_between_weight = 1``, τ = 0.3) instead of the
-paper's α·ρ_S (α = 0): on 3 seeds, held-out within-frame ranking 0.931 against 0.843 with α = 0.5. The simulated
-operator also applies the closed-loop operator's grass rule (``offpath_run_m = 5``: a candidate that stays more than
-5 m on grass or dirt beside paving is rejected as ``"offpath"``, as severe as a road crossing), without which Phase
-III was only level with Phase I in closed loop (59 against 57 held-out interventions over 3 seeds); with it Phase III
-needs fewer than Phase I in two reruns of 3 seeds on two machines (44 against 57; 158 against 193 over 3 agent
-seeds: 0.83 [0.68, 1.01]×; ``docs/reward.md`` §3.1 and §5). The ``paper`` preset keeps α = 0.5, no ranking term and
-the cost-only operator."""
-
-
-def get_reward_preset(name: str, *, quick: bool | None = None) -> RewardConfig:
-    """Reward settings of a pipeline preset; ``quick=None`` follows :func:`creste_lab.config.fast_mode`.
+def get_reward_preset(name: str | PresetConfig, *, quick: bool | None = None) -> RewardConfig:
+    """Reward settings of a preset (its name or a :class:`~creste_lab.presets.PresetConfig`): the ``reward`` branch of
+    :func:`creste_lab.presets.preset_config`; ``quick=None`` follows :func:`creste_lab.config.fast_mode`.
 
     Raises:
         ValueError: on an unknown preset (the message lists the valid names).
     """
-    try:
-        cfg = REWARD_PRESETS[name]
-    except KeyError:
-        raise ValueError(f"unknown reward preset {name!r}; valid presets: {sorted(REWARD_PRESETS)}") from None
+    from creste_lab.presets import preset_config
+
+    cfg = preset_config(name).reward
     if quick is None:
         quick = fast_mode()
     return cfg.quick() if quick else cfg

@@ -1,4 +1,4 @@
-"""The hidden operator cost of the embedded world (``DESIGN.md`` §5).
+"""The hidden operator cost of the embedded world (the preferences the expert and the simulated operator share).
 
 The simulated operator prefers paved pedestrian surfaces, tolerates grass and dirt, uses the road
 only on crosswalks, and never drives into a curb or an obstacle. That preference is a per-class cost

@@ -167,5 +167,5 @@ def test_label_config_refuses_a_preset_it_has_no_settings_for():
     from creste_lab.config import get_preset
 
     assert label_config("paper").pca_components == 128 and label_config("lab").pca_components == 64
-    with pytest.raises(ValueError, match="no label settings for preset 'campus'"):
+    with pytest.raises(ValueError, match="unknown preset 'campus'; valid presets"):
         label_config(dc.replace(get_preset("lab"), name="campus"))

@@ -1,6 +1,6 @@
 """Tests for the grid MDP: soft value iteration and state visitation (fast kernels vs loop references).
 
-Taxonomy per STYLE.md §10: smoke, shapes, exceptions, known values (corridor, uniform reward,
+Kinds of test: smoke, shapes, exceptions, known values (corridor, uniform reward,
 deterministic goal reaching), invariants (π sums to 1, shift invariance, mass conservation, with
 hypothesis), gradcheck, fast-vs-reference agreement, and the MaxEnt gradient identities that tie
 value iteration and visitation together.

@@ -19,7 +19,7 @@ from creste_lab.reward.active import (
 )
 from creste_lab.reward.annotations import BAD, GOOD, Annotation, AnnotationStore
 from creste_lab.reward.annotator import WorldAnnotator
-from creste_lab.reward.config import REWARD_PRESETS, IrlConfig, MsfcnConfig, RewardConfig, get_reward_preset
+from creste_lab.reward.config import IrlConfig, MsfcnConfig, RewardConfig, get_reward_preset
 from creste_lab.reward.evaluate import evaluate_reward, oracle_reward, path_score
 from creste_lab.reward.msfcn import MultiScaleFCN
 from creste_lab.reward.train import load_checkpoint, predict_reward, train_reward_model
@@ -34,7 +34,7 @@ class TestMsfcn:
     @pytest.mark.parametrize("preset, widths", [("paper", ((64, 32), (32, 16), (32, 32))), ("lab", ((32, 16), (16, 8), (16, 16)))])
     def test_shapes_and_presets(self, preset: str, widths) -> None:
         torch.manual_seed(3)  # at init the bias can put every output on one side of 0 (lab: seeds 0, 2, 4); seed 3 straddles it
-        cfg = REWARD_PRESETS[preset].msfcn
+        cfg = get_reward_preset(preset, quick=False).msfcn
         assert (cfg.prepool, cfg.skip, cfg.trunk) == widths
         net = MultiScaleFCN(40, cfg)
         with torch.no_grad():
