@@ -3,7 +3,9 @@
 Modules:
 
 - :mod:`~creste_lab.labels.depth`: sparse LiDAR depth and dense completion (bilateral or the reference's IDW).
-- :mod:`~creste_lab.labels.teacher`: the DINOv2 ViT teacher (offline weights, cached and hash-checked) and PCA targets.
+- :mod:`~creste_lab.labels.teacher`: the DINOv2 teacher adapter (re-exports the three below);
+  :mod:`~creste_lab.labels.dinov2`: the ViT; :mod:`~creste_lab.labels.teacher_weights`: its offline weights (cached
+  and hash-checked); :mod:`~creste_lab.labels.pca`: the PCA targets.
 - :mod:`~creste_lab.labels.dbscan`: DBSCAN, multi-threshold DBSCAN, RANSAC ground plane.
 - :mod:`~creste_lab.labels.instances`: the instance-source protocol, static segments, dynamic instances, IoU merge.
 - :mod:`~creste_lab.labels.bev`: static/dynamic/elevation BEV maps.
