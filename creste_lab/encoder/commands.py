@@ -6,6 +6,7 @@ import dataclasses
 import logging
 import os
 from pathlib import Path
+from typing import TypedDict
 
 import torch
 import torch.distributed as dist
@@ -15,12 +16,20 @@ from creste_lab.encoder.config import EncoderConfig, encoder_config
 from creste_lab.encoder.evaluate import evaluate_encoder
 from creste_lab.encoder.export import export_encoder
 from creste_lab.encoder.model import CresteEncoder
-from creste_lab.encoder.targets import DYNAMIC_DILATION_M, GroundTruthLabels, LabelSetLabels, TeacherFrom
+from creste_lab.encoder.targets import DYNAMIC_DILATION_M, GroundTruthLabels, LabelSetLabels, LabelSource, TeacherFrom
 from creste_lab.encoder.train import latest_checkpoint, load_checkpoint, train_stage
 
 __all__ = ["train_encoder", "load_run", "evaluate_runs", "format_table", "TABLE_METRICS"]
 
 log = logging.getLogger(__name__)
+
+
+class _TrainOverrides(TypedDict, total=False):
+    """The :class:`~creste_lab.encoder.config.TrainConfig` fields :func:`train_encoder` may override."""
+
+    batch_size: int
+    freeze_epochs: int
+    lr_gamma: float
 
 
 def train_encoder(
@@ -92,14 +101,22 @@ def train_encoder(
     """
     pipeline = get_preset(preset)
     cfg = encoder_config(preset, variant)
+    overrides: _TrainOverrides = {}  # only the ones given; the rest stay the preset's
+    if batch_size is not None:
+        overrides["batch_size"] = batch_size
+    if freeze_epochs is not None:
+        overrides["freeze_epochs"] = freeze_epochs
+    if lr_gamma is not None:
+        overrides["lr_gamma"] = lr_gamma
     cfg = dataclasses.replace(
         cfg,
         semantic_in_y_bev=semantic_in_y_bev,
         splat=dataclasses.replace(cfg.splat, mode=splat_mode, lift_depth=lift_depth),
         bev=dataclasses.replace(cfg.bev, dynamic_loss=dynamic_loss),
         loss=dataclasses.replace(cfg.loss, mover_depth=mover_depth_weight),
-        train=dataclasses.replace(cfg.train, dynamic_weighting=dynamic_weighting, dynamic_class_weights=dynamic_class_weights, **{k: v for k, v in
-                                  (("batch_size", batch_size), ("freeze_epochs", freeze_epochs), ("lr_gamma", lr_gamma)) if v is not None}),  # fmt: skip
+        train=dataclasses.replace(
+            cfg.train, dynamic_weighting=dynamic_weighting, dynamic_class_weights=dynamic_class_weights, **overrides
+        ),
     )
     out = Path(out)
     own_group = False
@@ -107,6 +124,7 @@ def train_encoder(
         dist.init_process_group("gloo")
         own_group = True
     try:
+        source: LabelSource
         if labels is None:
             source = GroundTruthLabels(data, pipeline, teacher_channels=cfg.rgbd.teacher_channels, sequences=sequences, seed=cfg.train.seed)
         else:
@@ -182,7 +200,7 @@ def evaluate_runs(
         raise ValueError(f"evaluate_runs: against must be 'ground_truth' or 'labels', got {against!r}")
     pipeline = get_preset(preset)
     results: dict[str, dict[str, float]] = {}
-    sources: dict[int, object] = {}
+    sources: dict[int, LabelSource] = {}
     for name, run in runs.items():
         model = load_run(run, preset=preset)
         K = model.cfg.rgbd.teacher_channels

@@ -23,6 +23,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -56,7 +57,11 @@ _STAGES = (
     _Stage(4, 5, 2, 6, 112, 192),
     _Stage(1, 3, 1, 6, 192, 320),
 )
-_BN = dict(eps=1e-3, momentum=0.01)
+
+
+def _bn(num_features: int) -> nn.BatchNorm2d:
+    """BatchNorm with the TensorFlow EfficientNet settings (eps 1e-3, momentum 0.01)."""
+    return nn.BatchNorm2d(num_features, eps=1e-3, momentum=0.01)
 
 
 class SameConv2d(nn.Conv2d):
@@ -82,16 +87,16 @@ class MBConv(nn.Module):
         self.expand = expand != 1
         if self.expand:
             self._expand_conv = SameConv2d(c_in, mid, 1, bias=False)
-            self._bn0 = nn.BatchNorm2d(mid, **_BN)
+            self._bn0 = _bn(mid)
         self._depthwise_conv = SameConv2d(mid, mid, kernel, stride=stride, groups=mid, bias=False)
-        self._bn1 = nn.BatchNorm2d(mid, **_BN)
+        self._bn1 = _bn(mid)
         self.se = se
         if se:
             r = max(1, int(c_in * 0.25))
             self._se_reduce = SameConv2d(mid, r, 1)
             self._se_expand = SameConv2d(r, mid, 1)
         self._project_conv = SameConv2d(mid, c_out, 1, bias=False)
-        self._bn2 = nn.BatchNorm2d(c_out, **_BN)
+        self._bn2 = _bn(c_out)
         self.act = act()
         self.skip = stride == 1 and c_in == c_out
 
@@ -121,8 +126,8 @@ class EfficientNet(nn.Module):
         act = nn.ReLU6 if variant == "lite0" else nn.SiLU
         se = variant == "b0"
         self._conv_stem = SameConv2d(in_channels, 32, 3, stride=2, bias=False)
-        self._bn0 = nn.BatchNorm2d(32, **_BN)
-        blocks = []
+        self._bn0 = _bn(32)
+        blocks: list[MBConv] = []
         self._endpoint_after: list[int] = []
         for st in _STAGES:
             for r in range(st.repeats):
@@ -132,13 +137,14 @@ class EfficientNet(nn.Module):
         strides = [b._depthwise_conv.stride[0] for b in blocks]
         self._endpoint_after = [i for i in range(len(blocks) - 1) if strides[i + 1] == 2] + [len(blocks) - 1]
         self._conv_head = SameConv2d(320, 1280, 1, bias=False)
-        self._bn1 = nn.BatchNorm2d(1280, **_BN)
+        self._bn1 = _bn(1280)
         self._fc = nn.Linear(1280, 1000)
         self.act = act()
 
     def endpoint_channels(self) -> list[tuple[int, int]]:
         """(stride, channels) of the endpoints r1 … r5."""
-        return [(2 ** (k + 1), self._blocks[i]._bn2.num_features) for k, i in enumerate(self._endpoint_after)]
+        blocks = [cast(MBConv, self._blocks[i]) for i in self._endpoint_after]  # the ModuleList holds MBConvs only
+        return [(2 ** (k + 1), b._bn2.num_features) for k, b in enumerate(blocks)]
 
     def endpoints(self, x: Tensor) -> list[Tensor]:
         """Feature maps r1 … r5 (strides 2, 4, 8, 16, 32) of a preprocessed (B, C, H, W) input."""

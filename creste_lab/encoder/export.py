@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+from typing import Any
 
 import torch
 from safetensors import SafetensorError
@@ -33,7 +34,7 @@ def input_contract(model: CresteEncoder, pipeline: PipelineConfig, calib: Calibr
     """The JSON-serialisable input/output contract of ``model``."""
     cam, g = pipeline.camera, model.grid
     ds = model.cfg.rgbd.feature_downsample
-    c = {
+    c: dict[str, dict[str, Any]] = {
         "image": {"height_px": cam.height_px, "width_px": cam.width_px, "layout": "B 3 H W", "channel_order": "RGB",
                   "dtype": "float32", "range": [0.0, 1.0], "rectified": True},
         "depth": {"layout": "B 1 H W", "units": "metres", "no_return": 0.0, "required": model.rgbd.use_depth,

@@ -421,7 +421,7 @@ def depth_lift_splat_reference(
     centres = bins.centres(torch.float64)
     M = grid.lidar_to_map_matrix()
     P = p2p.detach().to(torch.float64).cpu().numpy()
-    out = [[[None] * grid.cols for _ in range(grid.rows)] for _ in range(B)]
+    out: list[list[list[Tensor | None]]] = [[[None] * grid.cols for _ in range(grid.rows)] for _ in range(B)]
     for b in range(B):
         for v in range(H):
             for u in range(W):
@@ -433,7 +433,8 @@ def depth_lift_splat_reference(
                     if not (0 <= ri < grid.rows and 0 <= ci < grid.cols and z_range_m[0] <= x[2] < z_range_m[1]):
                         continue
                     term = probs[b, d, v, u] * feats[b, :, v, u]
-                    out[b][ri][ci] = term if out[b][ri][ci] is None else out[b][ri][ci] + term
+                    prev = out[b][ri][ci]
+                    out[b][ri][ci] = term if prev is None else prev + term
     zero = torch.zeros(C, dtype=feats.dtype)
     return torch.stack([torch.stack([torch.stack([c if c is not None else zero for c in row], -1) for row in img], -2) for img in out])
 
@@ -584,8 +585,8 @@ def soft_splat_reference(points: Tensor, feats: Tensor, grid: BevGrid, z_range_m
     """Slow reference of :func:`soft_splat`: a Python loop over batch, points and the 4 corners."""
     B, C, N = feats.shape
     M = torch.as_tensor(grid.lidar_to_map_matrix(), dtype=points.dtype)
-    acc = [[[None] * grid.cols for _ in range(grid.rows)] for _ in range(B)]
-    den = [[[None] * grid.cols for _ in range(grid.rows)] for _ in range(B)]
+    acc: list[list[list[Tensor | None]]] = [[[None] * grid.cols for _ in range(grid.rows)] for _ in range(B)]
+    den: list[list[list[Tensor | None]]] = [[[None] * grid.cols for _ in range(grid.rows)] for _ in range(B)]
     for b in range(B):
         for n in range(N):
             p = points[b, n]
@@ -599,8 +600,9 @@ def soft_splat_reference(points: Tensor, feats: Tensor, grid: BevGrid, z_range_m
                     continue
                 w = (1 - (row - ri).abs()) * (1 - (col - ci).abs())  # bilinear hat weight of this corner
                 t = w * feats[b, :, n]
-                acc[b][ri][ci] = t if acc[b][ri][ci] is None else acc[b][ri][ci] + t
-                den[b][ri][ci] = w if den[b][ri][ci] is None else den[b][ri][ci] + w
+                prev_acc, prev_den = acc[b][ri][ci], den[b][ri][ci]
+                acc[b][ri][ci] = t if prev_acc is None else prev_acc + t
+                den[b][ri][ci] = w if prev_den is None else prev_den + w
     zc, z1 = torch.zeros(C, dtype=feats.dtype), torch.zeros((), dtype=feats.dtype)
     feat_maps, dens = [], []
     for b in range(B):

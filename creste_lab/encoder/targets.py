@@ -106,8 +106,9 @@ def collate(samples: list[EncoderSample]) -> dict[str, Tensor]:
     """Stack samples into a batch dict of tensors (keys = the tensor fields)."""
     names = ("rgb", "depth_m", "p2p", "depth_label_m", "teacher", "static_bev", "dynamic_bev", "elevation", "fov_mask")
     batch = {n: torch.stack([getattr(s, n) for s in samples]) for n in names}
-    if all(s.dynamic_mask is not None for s in samples):
-        batch["dynamic_mask"] = torch.stack([s.dynamic_mask for s in samples])
+    masks = [s.dynamic_mask for s in samples if s.dynamic_mask is not None]
+    if len(masks) == len(samples):  # only when every sample has one
+        batch["dynamic_mask"] = torch.stack(masks)
     return batch
 
 

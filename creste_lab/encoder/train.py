@@ -25,6 +25,7 @@ import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import torch
 import torch.distributed as dist
@@ -93,7 +94,8 @@ def compute_losses(model: CresteEncoder, batch: dict[str, torch.Tensor], stage: 
             terms["dynamic"] = w.dynamic * supcon_loss(full.bev.dynamic, batch["dynamic_bev"], fov, temperature=t.supcon_temperature,
                                                        max_per_instance=t.supcon_max_per_instance, generator=generator)  # fmt: skip
         terms["elevation"] = w.elevation * elevation_loss(full.bev.elevation, batch["elevation"])
-    terms["total"] = sum(terms.values())
+    # ``terms`` always holds the two depth terms, so the sum is a tensor, never ``sum``'s int start value.
+    terms["total"] = cast(torch.Tensor, sum(terms.values()))
     return terms
 
 
@@ -521,5 +523,8 @@ def set_dynamic_threshold(model: CresteEncoder, threshold: float) -> None:
         raise ValueError(f"set_dynamic_threshold: threshold must be in (0, 1), got {threshold}")
     if model.cfg.bev.dynamic_loss != "ce" or model.cfg.bev.dynamic_classes != 2:
         raise ValueError("set_dynamic_threshold: needs the 2-class cross-entropy dynamic head")
+    bias = model.bev_net.dynamic_head.proj.bias
+    if bias is None:
+        raise ValueError("set_dynamic_threshold: the dynamic head's output projection has no bias to shift")
     with torch.no_grad():
-        model.bev_net.dynamic_head.proj.bias[1] -= math.log(threshold / (1.0 - threshold))
+        bias[1] -= math.log(threshold / (1.0 - threshold))
