@@ -46,7 +46,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from creste_lab.geometry import BevGrid, project_lidar_to_image
+from creste_lab.geometry import BevGrid, LidarProjection, project_lidar_to_image
 from creste_lab.labels.dbscan import dbscan, multi_dbscan, ransac_plane
 from creste_lab.types import Calibration
 
@@ -554,15 +554,7 @@ def dynamic_instances(
     if img.shape[:2] != (H, W):
         raise ValueError(f"dynamic_instances: image is {img.shape[:2]}, the calibration says {(H, W)}")
     xyz = p[:, :3].astype(np.float64)
-    inside = grid.contains(xyz[:, :2]) if grid is not None else np.ones(len(p), bool)
-    _, ground = (
-        ransac_plane(xyz[inside], rng, threshold_m=cfg.ground_threshold_m, iterations=cfg.ransac_iterations)
-        if inside.sum() >= 3
-        else (None, np.zeros(inside.sum(), bool))
-    )
-    ng = np.zeros(len(p), bool)
-    ng[inside] = ~ground
-    ng &= xyz[:, 2] > cfg.min_z_m
+    ng = _nonground(xyz, grid, rng, cfg)
     idx = np.flatnonzero(ng)
     q = xyz[idx]
     runs = multi_dbscan(q, cfg.eps_m, cfg.min_samples) if len(q) else []
@@ -570,31 +562,75 @@ def dynamic_instances(
     masks: list[tuple[np.ndarray, int]] = []  # (bool over q, class)
     boxes = np.zeros((0, 4))
     if cfg.use_people_detector and proj is not None:
-        boxes = detect_people(img)
-        if len(boxes):
-            seg = source.box_masks(img, boxes) if source is not None else [_box_mask(b, H, W) for b in boxes]
-            for m in seg:
-                sel = np.zeros(len(q), bool)
-                k = proj.kept
-                sel[k] = m[np.floor(proj.uv[k, 1]).astype(int), np.floor(proj.uv[k, 0]).astype(int)]
-                if sel.sum() >= 3:
-                    masks.append((sel, 1))
+        boxes, masks = _box_prompt_masks(img, proj, len(q), source)
     if cfg.use_motion and len(q) and others_ref:
-        mov = moving_points(q, others_ref, cfg.motion_radius_m, origins_ref=others_origin_ref if cfg.motion_free_space else None,
-                            cone_deg=cfg.free_space_cone_deg, margin_m=cfg.free_space_margin_m)  # fmt: skip
-        if mov.sum() >= cfg.motion_min_points:
-            lab = dbscan(q[mov], 0.5, 3)
-            mi = np.flatnonzero(mov)
-            for c in range(lab.max() + 1):
-                members = mi[lab == c]
-                if len(members) < cfg.motion_min_points:
-                    continue
-                sel = np.zeros(len(q), bool)
-                sel[members] = True
-                ext = np.ptp(q[members, :2], axis=0).max()
-                masks.append((sel, 2 if ext > cfg.vehicle_extent_m else 1))
-    inst_q = np.zeros(len(q), np.int32)
-    cls_q = np.zeros(len(q), np.uint8)
+        masks += _motion_masks(q, others_ref, others_origin_ref, cfg)
+    inst_q, cls_q = _match_masks(masks, runs, len(q), cfg.iou_threshold)
+    point_instance = np.zeros(len(p), np.int32)
+    point_class = np.zeros(len(p), np.uint8)
+    point_instance[idx] = inst_q
+    point_class[idx] = cls_q
+    image_ids = _instance_image(proj, inst_q, H, W)
+    return DynamicInstances(point_instance, point_class, ng, image_ids, boxes)
+
+
+def _nonground(xyz: np.ndarray, grid: BevGrid | None, rng: np.random.Generator, cfg: DynamicConfig) -> np.ndarray:
+    """(N,) bool: inside ``grid``, off the RANSAC ground plane and above ``cfg.min_z_m``."""
+    inside = grid.contains(xyz[:, :2]) if grid is not None else np.ones(len(xyz), bool)
+    _, ground = (
+        ransac_plane(xyz[inside], rng, threshold_m=cfg.ground_threshold_m, iterations=cfg.ransac_iterations)
+        if inside.sum() >= 3
+        else (None, np.zeros(inside.sum(), bool))
+    )
+    ng = np.zeros(len(xyz), bool)
+    ng[inside] = ~ground
+    ng &= xyz[:, 2] > cfg.min_z_m
+    return ng
+
+
+def _box_prompt_masks(img: np.ndarray, proj: LidarProjection, n: int,
+                      source: InstanceSource | None) -> tuple[np.ndarray, list[tuple[np.ndarray, int]]]:  # fmt: skip
+    """People-detector boxes of the image and, per box with ≥ 3 of the ``n`` points, its pedestrian point mask."""
+    H, W = img.shape[:2]
+    boxes = detect_people(img)
+    masks: list[tuple[np.ndarray, int]] = []
+    if len(boxes):
+        seg = source.box_masks(img, boxes) if source is not None else [_box_mask(b, H, W) for b in boxes]
+        for m in seg:
+            sel = np.zeros(n, bool)
+            k = proj.kept
+            sel[k] = m[np.floor(proj.uv[k, 1]).astype(int), np.floor(proj.uv[k, 0]).astype(int)]
+            if sel.sum() >= 3:
+                masks.append((sel, 1))
+    return boxes, masks
+
+
+def _motion_masks(q: np.ndarray, others_ref: Sequence[np.ndarray], others_origin_ref: Sequence[np.ndarray] | None,
+                  cfg: DynamicConfig) -> list[tuple[np.ndarray, int]]:  # fmt: skip
+    """Point masks of the DBSCAN groups of moving points, classed vehicle (2) when wide, else pedestrian (1)."""
+    origins = others_origin_ref if cfg.motion_free_space else None
+    mov = moving_points(q, others_ref, cfg.motion_radius_m, origins_ref=origins, cone_deg=cfg.free_space_cone_deg,
+                        margin_m=cfg.free_space_margin_m)  # fmt: skip
+    masks: list[tuple[np.ndarray, int]] = []
+    if mov.sum() >= cfg.motion_min_points:
+        lab = dbscan(q[mov], 0.5, 3)
+        mi = np.flatnonzero(mov)
+        for c in range(lab.max() + 1):
+            members = mi[lab == c]
+            if len(members) < cfg.motion_min_points:
+                continue
+            sel = np.zeros(len(q), bool)
+            sel[members] = True
+            ext = np.ptp(q[members, :2], axis=0).max()
+            masks.append((sel, 2 if ext > cfg.vehicle_extent_m else 1))
+    return masks
+
+
+def _match_masks(masks: list[tuple[np.ndarray, int]], runs: list[np.ndarray], n: int,
+                 iou_threshold: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """(n,) instance ids and classes: each mask takes its best-IoU DBSCAN cluster (else its points), in order."""
+    inst_q = np.zeros(n, np.int32)
+    cls_q = np.zeros(n, np.uint8)
     next_id = 1
     for sel, cls in masks:
         best_iou, best = 0.0, sel
@@ -608,25 +644,26 @@ def dynamic_instances(
                 iou = float((cm & sel).sum() / (cm | sel).sum())
                 if iou > best_iou:
                     best_iou, best = iou, cm
-        pts = best if best_iou >= cfg.iou_threshold else sel
+        pts = best if best_iou >= iou_threshold else sel
         free = pts & (inst_q == 0)
         if free.sum() < 3:
             continue
         inst_q[free] = next_id
         cls_q[free] = cls
         next_id += 1
-    point_instance = np.zeros(len(p), np.int32)
-    point_class = np.zeros(len(p), np.uint8)
-    point_instance[idx] = inst_q
-    point_class[idx] = cls_q
+    return inst_q, cls_q
+
+
+def _instance_image(proj: LidarProjection | None, inst_q: np.ndarray, H: int, W: int) -> np.ndarray:
+    """(H, W) int32 instance ids at the points' pixels, dilated 7 × 7 (zeros without instances)."""
     image_ids = np.zeros((H, W), np.int32)
-    if proj is not None and next_id > 1:
+    if proj is not None and inst_q.any():
         import cv2
 
         k = proj.kept & (inst_q > 0)
         image_ids[np.floor(proj.uv[k, 1]).astype(int), np.floor(proj.uv[k, 0]).astype(int)] = inst_q[k]
         image_ids = cv2.dilate(image_ids.astype(np.float32), np.ones((7, 7), np.uint8)).astype(np.int32)
-    return DynamicInstances(point_instance, point_class, ng, image_ids, boxes)
+    return image_ids
 
 
 # --------------------------------------------------------------------------------------------

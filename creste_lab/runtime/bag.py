@@ -31,9 +31,10 @@ from __future__ import annotations
 
 import logging
 from collections import deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -141,98 +142,128 @@ def write_bag(frames: Iterable[SensorFrame], path: str | Path, *, ros: str = "ro
     if ros not in ("ros1", "ros2"):
         raise ValueError(f"write_bag: ros must be 'ros1' or 'ros2', got {ros!r}")
     ts = _typestore(ros)
-    T = ts.types
     path = Path(path)
     drop = set(int(i) for i in drop_lidar)
-    def ty(pkg: str, name: str) -> str:
-        return f"{pkg}/msg/{name}"
-
-    def stamp(t_s: float):
-        sec = int(np.floor(t_s))
-        nsec = int(round((t_s - sec) * 1e9))
-        if nsec >= 1_000_000_000:
-            sec, nsec = sec + 1, nsec - 1_000_000_000
-        return T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec)
-
-    Header = T["std_msgs/msg/Header"]
-    has_seq = "seq" in Header.__dataclass_fields__  # ROS1 headers carry a sequence number
-
-    def header(t_s: float, frame_id: str, seq: int = 0):
-        return Header(stamp=stamp(t_s), frame_id=frame_id, **({"seq": seq} if has_seq else {}))
-
+    header = _header_maker(ts.types)
     ser = ts.serialize_ros1 if ros == "ros1" else ts.serialize_cdr
     writer = Writer1(path) if ros == "ros1" else Writer2(path, version=9)
-    PF = T[ty("sensor_msgs", "PointField")]
-    fields = [PF(name=n, offset=4 * i, datatype=PF.FLOAT32, count=1) for i, n in enumerate(("x", "y", "z", "intensity"))]
     with writer:
-        conns: dict[str, object] = {}
-
-        def conn(topic: str, msgtype: str):
-            if topic not in conns:
-                conns[topic] = writer.add_connection(topic, msgtype, typestore=ts)
-            return conns[topic]
-
+        conns: dict[str, Any] = {}  # topic → connection
         for k, fr in enumerate(frames):
             t = fr.timestamp_s + time_offset_s
             ns = int(round(t * 1e9))
-            c = fr.calib
-            if k == 0:
-                Tcl = c.T_cam_lidar
-                qx, qy, qz, qw = matrix_to_quat(Tcl[:3, :3])
-                tf = T[ty("geometry_msgs", "TransformStamped")](
-                    header=header(t, topics.camera_frame), child_frame_id=topics.lidar_frame,
-                    transform=T[ty("geometry_msgs", "Transform")](
-                        translation=T[ty("geometry_msgs", "Vector3")](x=float(Tcl[0, 3]), y=float(Tcl[1, 3]), z=float(Tcl[2, 3])),
-                        rotation=T[ty("geometry_msgs", "Quaternion")](x=qx, y=qy, z=qz, w=qw)))  # fmt: skip
-                msgtype = ty("tf2_msgs", "TFMessage")
-                writer.write(conn(topics.tf_static, msgtype), ns, ser(T[msgtype](transforms=[tf]), msgtype))
-            info_t = ty("sensor_msgs", "CameraInfo")
-            P = np.hstack([c.K, np.zeros((3, 1))])
-            roi = T[ty("sensor_msgs", "RegionOfInterest")](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
-            kw = dict(header=header(t, topics.camera_frame, k), height=c.height_px, width=c.width_px, distortion_model="plumb_bob",
-                      binning_x=0, binning_y=0, roi=roi)  # fmt: skip
-            if ros == "ros1":
-                kw.update(D=np.asarray(c.distortion, np.float64), K=c.K.ravel(), R=c.R_rect.ravel(), P=P.ravel())
-            else:
-                kw.update(d=np.asarray(c.distortion, np.float64), k=c.K.ravel(), r=c.R_rect.ravel(), p=P.ravel())
-            writer.write(conn(topics.camera_info, info_t), ns, ser(T[info_t](**kw), info_t))
-            if compressed:
-                import cv2
-
-                ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(fr.image_rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, 95])
-                img_t = ty("sensor_msgs", "CompressedImage")
-                msg = T[img_t](header=header(t, topics.camera_frame, k), format="rgb8; jpeg compressed bgr8", data=buf.ravel())
-            else:
-                img_t = ty("sensor_msgs", "Image")
-                h, w = fr.image_rgb.shape[:2]
-                msg = T[img_t](header=header(t, topics.camera_frame, k), height=h, width=w, encoding="rgb8", is_bigendian=0,
-                               step=3 * w, data=np.ascontiguousarray(fr.image_rgb).ravel())  # fmt: skip
-            writer.write(conn(topics.image, img_t), ns, ser(msg, img_t))
-            if fr.frame not in drop:
-                pts = np.ascontiguousarray(fr.points_lidar, np.float32)
-                pc_t = ty("sensor_msgs", "PointCloud2")
-                pc = T[pc_t](header=header(t, topics.lidar_frame, k), height=1, width=len(pts), fields=fields, is_bigendian=False,
-                             point_step=16, row_step=16 * len(pts), data=pts.view(np.uint8).ravel(), is_dense=True)  # fmt: skip
-                writer.write(conn(topics.points, pc_t), ns, ser(pc, pc_t))
-            Tw = fr.T_world_lidar
-            qx, qy, qz, qw = matrix_to_quat(Tw[:3, :3])
-            od_t = ty("nav_msgs", "Odometry")
-            pose = T[ty("geometry_msgs", "PoseWithCovariance")](
-                pose=T[ty("geometry_msgs", "Pose")](position=T[ty("geometry_msgs", "Point")](x=float(Tw[0, 3]), y=float(Tw[1, 3]), z=float(Tw[2, 3])),
-                                                    orientation=T[ty("geometry_msgs", "Quaternion")](x=qx, y=qy, z=qz, w=qw)),
-                covariance=np.zeros(36))  # fmt: skip
-            zero3 = T[ty("geometry_msgs", "Vector3")](x=0.0, y=0.0, z=0.0)
-            twist = T[ty("geometry_msgs", "TwistWithCovariance")](twist=T[ty("geometry_msgs", "Twist")](linear=zero3, angular=zero3), covariance=np.zeros(36))
-            writer.write(conn(topics.odometry, od_t), ns, ser(T[od_t](header=header(t, "world", k), child_frame_id=topics.lidar_frame, pose=pose, twist=twist), od_t))
-            if fr.gps is not None:
-                g = fr.gps
-                nf_t = ty("sensor_msgs", "NavSatFix")
-                st = T[ty("sensor_msgs", "NavSatStatus")](status=0, service=1)
-                cov = np.diag([g.sigma_m**2, g.sigma_m**2, (2 * g.sigma_m) ** 2]).ravel()
-                writer.write(conn(topics.gps, nf_t), ns, ser(T[nf_t](header=header(t, "gps", k), status=st, latitude=g.lat_deg,
-                                                                    longitude=g.lon_deg, altitude=g.alt_m, position_covariance=cov,
-                                                                    position_covariance_type=2), nf_t))  # fmt: skip
+            messages = _frame_messages(ts.types, ros, header, topics, k, fr, t, compressed, fr.frame in drop)
+            for topic, msgtype, msg in messages:
+                if topic not in conns:
+                    conns[topic] = writer.add_connection(topic, msgtype, typestore=ts)
+                writer.write(conns[topic], ns, ser(msg, msgtype))
     return path
+
+
+def _ros_time(T: Mapping[str, Any], t_s: float) -> Any:
+    """``builtin_interfaces/Time`` of ``t_s`` seconds (nanoseconds rounded, a full second carried over)."""
+    sec = int(np.floor(t_s))
+    nsec = int(round((t_s - sec) * 1e9))
+    if nsec >= 1_000_000_000:
+        sec, nsec = sec + 1, nsec - 1_000_000_000
+    return T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec)
+
+
+def _header_maker(T: Mapping[str, Any]) -> Callable[..., Any]:
+    """A ``header(t_s, frame_id, seq=0)`` builder of ``std_msgs/Header`` (``seq`` only where it exists: ROS1)."""
+    Header = T["std_msgs/msg/Header"]
+    has_seq = "seq" in Header.__dataclass_fields__  # ROS1 headers carry a sequence number
+
+    def header(t_s: float, frame_id: str, seq: int = 0) -> Any:
+        return Header(stamp=_ros_time(T, t_s), frame_id=frame_id, **({"seq": seq} if has_seq else {}))
+
+    return header
+
+
+def _frame_messages(T: Mapping[str, Any], ros: str, header: Callable[..., Any], topics: BagTopics, k: int,
+                    fr: SensorFrame, t: float, compressed: bool, drop_sweep: bool) -> Iterator[tuple[str, str, Any]]:
+    """``(topic, msgtype, message)`` of the k-th frame at ROS time ``t``, in the order :func:`write_bag` writes them."""
+    cam, lidar = topics.camera_frame, topics.lidar_frame
+    if k == 0:
+        yield topics.tf_static, "tf2_msgs/msg/TFMessage", _tf_static_message(T, header(t, cam), fr.calib, topics)
+    yield topics.camera_info, "sensor_msgs/msg/CameraInfo", _camera_info_message(T, ros, header(t, cam, k), fr.calib)
+    yield (topics.image, *_image_message(T, header(t, cam, k), fr.image_rgb, compressed))
+    if not drop_sweep:
+        yield topics.points, "sensor_msgs/msg/PointCloud2", _cloud_message(T, header(t, lidar, k), fr.points_lidar)
+    yield topics.odometry, "nav_msgs/msg/Odometry", _odometry_message(T, header(t, "world", k), fr.T_world_lidar, lidar)
+    if fr.gps is not None:
+        yield topics.gps, "sensor_msgs/msg/NavSatFix", _navsat_message(T, header(t, "gps", k), fr.gps)
+
+
+def _tf_static_message(T: Mapping[str, Any], hdr: Any, calib: Calibration, topics: BagTopics) -> Any:
+    """``tf2_msgs/TFMessage`` holding the camera ← LiDAR transform of ``calib``."""
+    Tcl = calib.T_cam_lidar
+    qx, qy, qz, qw = matrix_to_quat(Tcl[:3, :3])
+    tf = T["geometry_msgs/msg/TransformStamped"](
+        header=hdr, child_frame_id=topics.lidar_frame,
+        transform=T["geometry_msgs/msg/Transform"](
+            translation=T["geometry_msgs/msg/Vector3"](x=float(Tcl[0, 3]), y=float(Tcl[1, 3]), z=float(Tcl[2, 3])),
+            rotation=T["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw)))  # fmt: skip
+    return T["tf2_msgs/msg/TFMessage"](transforms=[tf])
+
+
+def _camera_info_message(T: Mapping[str, Any], ros: str, hdr: Any, c: Calibration) -> Any:
+    """``sensor_msgs/CameraInfo`` of a calibration (its matrices are ``D K R P`` in ROS1, ``d k r p`` in ROS2)."""
+    P = np.hstack([c.K, np.zeros((3, 1))])
+    roi = T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
+    kw = dict(header=hdr, height=c.height_px, width=c.width_px, distortion_model="plumb_bob", binning_x=0, binning_y=0,
+              roi=roi)  # fmt: skip
+    if ros == "ros1":
+        kw.update(D=np.asarray(c.distortion, np.float64), K=c.K.ravel(), R=c.R_rect.ravel(), P=P.ravel())
+    else:
+        kw.update(d=np.asarray(c.distortion, np.float64), k=c.K.ravel(), r=c.R_rect.ravel(), p=P.ravel())
+    return T["sensor_msgs/msg/CameraInfo"](**kw)
+
+
+def _image_message(T: Mapping[str, Any], hdr: Any, image_rgb: np.ndarray, compressed: bool) -> tuple[str, Any]:
+    """``(msgtype, message)`` of an image: JPEG ``sensor_msgs/CompressedImage``, or raw ``rgb8`` ``Image``."""
+    if compressed:
+        import cv2
+
+        ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(image_rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, 95])
+        img_t = "sensor_msgs/msg/CompressedImage"
+        return img_t, T[img_t](header=hdr, format="rgb8; jpeg compressed bgr8", data=buf.ravel())
+    img_t = "sensor_msgs/msg/Image"
+    h, w = image_rgb.shape[:2]
+    return img_t, T[img_t](header=hdr, height=h, width=w, encoding="rgb8", is_bigendian=0, step=3 * w,
+                           data=np.ascontiguousarray(image_rgb).ravel())  # fmt: skip
+
+
+def _cloud_message(T: Mapping[str, Any], hdr: Any, points_lidar: np.ndarray) -> Any:
+    """``sensor_msgs/PointCloud2`` of the sweep as float32 ``x, y, z, intensity`` (16 bytes a point, one row)."""
+    PF = T["sensor_msgs/msg/PointField"]
+    fields = [PF(name=n, offset=4 * i, datatype=PF.FLOAT32, count=1) for i, n in enumerate(("x", "y", "z", "intensity"))]
+    pts = np.ascontiguousarray(points_lidar, np.float32)
+    return T["sensor_msgs/msg/PointCloud2"](header=hdr, height=1, width=len(pts), fields=fields, is_bigendian=False,
+                                            point_step=16, row_step=16 * len(pts), data=pts.view(np.uint8).ravel(),
+                                            is_dense=True)  # fmt: skip
+
+
+def _odometry_message(T: Mapping[str, Any], hdr: Any, Tw: np.ndarray, child_frame_id: str) -> Any:
+    """``nav_msgs/Odometry`` of the LiDAR pose ``Tw`` in the world (zero twist, zero covariances)."""
+    qx, qy, qz, qw = matrix_to_quat(Tw[:3, :3])
+    position = T["geometry_msgs/msg/Point"](x=float(Tw[0, 3]), y=float(Tw[1, 3]), z=float(Tw[2, 3]))
+    orientation = T["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw)
+    pose = T["geometry_msgs/msg/PoseWithCovariance"](
+        pose=T["geometry_msgs/msg/Pose"](position=position, orientation=orientation), covariance=np.zeros(36))
+    zero3 = T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
+    twist = T["geometry_msgs/msg/TwistWithCovariance"](twist=T["geometry_msgs/msg/Twist"](linear=zero3, angular=zero3),
+                                                       covariance=np.zeros(36))  # fmt: skip
+    return T["nav_msgs/msg/Odometry"](header=hdr, child_frame_id=child_frame_id, pose=pose, twist=twist)
+
+
+def _navsat_message(T: Mapping[str, Any], hdr: Any, g: GpsFix) -> Any:
+    """``sensor_msgs/NavSatFix`` of a fix (status FIX, service GPS, diagonal covariance σ², σ², (2σ)²)."""
+    st = T["sensor_msgs/msg/NavSatStatus"](status=0, service=1)
+    cov = np.diag([g.sigma_m**2, g.sigma_m**2, (2 * g.sigma_m) ** 2]).ravel()
+    nf_t = "sensor_msgs/msg/NavSatFix"
+    return T[nf_t](header=hdr, status=st, latitude=g.lat_deg, longitude=g.lon_deg, altitude=g.alt_m,
+                   position_covariance=cov, position_covariance_type=2)  # fmt: skip
 
 
 # ---- reading ------------------------------------------------------------------------------

@@ -392,6 +392,61 @@ def _robot_triangle(pose: np.ndarray, size_m: float) -> np.ndarray:
     return arc_world_xy(pose, tri)
 
 
+def _replay_background(fig, ax, world, lg, half: float, background: str) -> None:
+    """Draw ``world`` around the route and the path: its terrain colours, or its hidden cost with a colour bar."""
+    crop = None if world is None else _world_crop(world, np.vstack([lg.mission.route_xy_m, lg.pose[:, :2]]), half)
+    if crop is None:
+        return
+    rows, cols, ext = crop
+    if background == "terrain":
+        ax.imshow(terrain_to_rgb(world.terrain[rows, cols]), origin="lower", extent=ext, interpolation="nearest")
+    else:
+        cost = np.asarray(world.cost[rows, cols], np.float64)
+        finite = cost[np.isfinite(cost)]
+        hi = float(finite.max()) if finite.size else 1.0
+        cm = plt.get_cmap("YlGnBu").with_extremes(over=(0.85, 0.1, 0.1))
+        im = ax.imshow(np.where(np.isposinf(cost), 2 * hi + 1, cost), origin="lower", extent=ext,
+                       interpolation="nearest", cmap=cm, vmin=float(finite.min()) if finite.size else 0.0, vmax=hi)
+        fig.colorbar(im, ax=ax, fraction=0.046, pad=0.03, extend="max",
+                     label="hidden operator cost per metre (red: lethal)")
+
+
+def _replay_artists(ax, lg) -> tuple:
+    """Draw the route and subgoals; return the per-tick artists ``(fan, driven, chosen, robot, marks, title)``."""
+    route = lg.mission.route_xy_m
+    ax.plot(route[:, 0], route[:, 1], "k--", lw=1.0, label="OSM route")
+    sg = lg.mission.subgoals_xy_m
+    ax.plot(sg[:, 0], sg[:, 1], "o", ms=3, mfc="white", mec="k", lw=0, label="subgoals")
+    fan_lines = LineCollection([], colors="0.45", linewidths=0.7, alpha=0.8, label="candidate arcs (unscored)")
+    ax.add_collection(fan_lines)
+    (driven,) = ax.plot([], [], "-", color="navy", lw=1.8, label="driven")
+    (chosen,) = ax.plot([], [], "-", color="magenta", lw=3.0, label="chosen arc")
+    robot = plt.Polygon(np.zeros((3, 2)), closed=True, fc="yellow", ec="k", lw=1.2, zorder=5)
+    ax.add_patch(robot)
+    marks = []
+    for k, iv in enumerate(lg.interventions):
+        (m,) = ax.plot(*iv.xy_before, "+" if iv.fault == "traffic" else "x", color="red", ms=11, mew=2.5, zorder=6,
+                       label="intervention" if k == 0 else None, visible=False)  # fmt: skip
+        marks.append((iv.tick, m))
+    ax.legend(fontsize=7, loc="upper left", framealpha=0.8)
+    ax.set_xlabel("east [m]")
+    ax.set_ylabel("north [m]")
+    ax.set_aspect("equal")
+    title = ax.set_title("", fontsize=9)
+    return fan_lines, driven, chosen, robot, marks, title
+
+
+def _broken_path(lg) -> tuple[np.ndarray, np.ndarray]:
+    """The driven path with a NaN row after each reset tick, and the row of each tick in it."""
+    T = len(lg.t_s)
+    # The operator's carry after a reset is not driven.
+    path = lg.pose[:, :2].copy()
+    cuts = sorted({iv.tick for iv in lg.interventions if 0 <= iv.tick < T - 1})
+    path_nan = np.insert(path, [c + 1 for c in cuts], np.nan, axis=0)
+    where = np.arange(T) + np.searchsorted(np.asarray(cuts), np.arange(T), side="left")  # row of tick t in path_nan
+    return path_nan, where
+
+
 def animate_replay(
     replay, out: str | Path, *, world=None, arcs=None, background: str = "terrain", window_m: float = 24.0,
     max_frames: int = 60, fps: float = 10.0, dpi: int = 72,
@@ -445,44 +500,9 @@ def animate_replay(
 
     half = window_m / 2.0
     fig, ax = plt.subplots(figsize=(6.0, 6.0))
-    crop = None if world is None else _world_crop(world, np.vstack([lg.mission.route_xy_m, lg.pose[:, :2]]), half)
-    if crop is not None:
-        rows, cols, ext = crop
-        if background == "terrain":
-            ax.imshow(terrain_to_rgb(world.terrain[rows, cols]), origin="lower", extent=ext, interpolation="nearest")
-        else:
-            cost = np.asarray(world.cost[rows, cols], np.float64)
-            finite = cost[np.isfinite(cost)]
-            hi = float(finite.max()) if finite.size else 1.0
-            cm = plt.get_cmap("YlGnBu").with_extremes(over=(0.85, 0.1, 0.1))
-            im = ax.imshow(np.where(np.isposinf(cost), 2 * hi + 1, cost), origin="lower", extent=ext, interpolation="nearest",
-                           cmap=cm, vmin=float(finite.min()) if finite.size else 0.0, vmax=hi)  # fmt: skip
-            fig.colorbar(im, ax=ax, fraction=0.046, pad=0.03, extend="max", label="hidden operator cost per metre (red: lethal)")
-    route = lg.mission.route_xy_m
-    ax.plot(route[:, 0], route[:, 1], "k--", lw=1.0, label="OSM route")
-    sg = lg.mission.subgoals_xy_m
-    ax.plot(sg[:, 0], sg[:, 1], "o", ms=3, mfc="white", mec="k", lw=0, label="subgoals")
-    fan_lines = LineCollection([], colors="0.45", linewidths=0.7, alpha=0.8, label="candidate arcs (unscored)")
-    ax.add_collection(fan_lines)
-    (driven,) = ax.plot([], [], "-", color="navy", lw=1.8, label="driven")
-    (chosen,) = ax.plot([], [], "-", color="magenta", lw=3.0, label="chosen arc")
-    robot = plt.Polygon(np.zeros((3, 2)), closed=True, fc="yellow", ec="k", lw=1.2, zorder=5)
-    ax.add_patch(robot)
-    marks = []
-    for k, iv in enumerate(lg.interventions):
-        (m,) = ax.plot(*iv.xy_before, "+" if iv.fault == "traffic" else "x", color="red", ms=11, mew=2.5, zorder=6,
-                       label="intervention" if k == 0 else None, visible=False)  # fmt: skip
-        marks.append((iv.tick, m))
-    ax.legend(fontsize=7, loc="upper left", framealpha=0.8)
-    ax.set_xlabel("east [m]")
-    ax.set_ylabel("north [m]")
-    ax.set_aspect("equal")
-    title = ax.set_title("", fontsize=9)
-    # The driven path, NaN-broken after each reset (the operator's carry is not driven).
-    path = lg.pose[:, :2].copy()
-    cuts = sorted({iv.tick for iv in lg.interventions if 0 <= iv.tick < T - 1})
-    path_nan = np.insert(path, [c + 1 for c in cuts], np.nan, axis=0)
-    where = np.arange(T) + np.searchsorted(np.asarray(cuts), np.arange(T), side="left")  # row of tick t in path_nan
+    _replay_background(fig, ax, world, lg, half, background)
+    fan_lines, driven, chosen, robot, marks, title = _replay_artists(ax, lg)
+    path_nan, where = _broken_path(lg)
 
     def update(i: int) -> None:
         t = int(ticks[i])
