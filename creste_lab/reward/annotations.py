@@ -229,7 +229,7 @@ class AnnotationStore:
 
     def keys(self) -> list[tuple[str, int]]:
         """Every (sequence, frame) in the store, sorted (temporary files ignored)."""
-        out = []
+        out: list[tuple[str, int]] = []
         if not self.root.is_dir():
             return out
         for seq_dir in sorted(p for p in self.root.iterdir() if p.is_dir()):

@@ -120,7 +120,8 @@ class SimulatedAnnotator:
             An :class:`Annotation` (expert first), ``annotator = "simulated"``, with reasons.
         """
         expert_w = ego_to_world(pose_xyyaw, cands.expert_xy)
-        labels, reasons = [GOOD], [()]
+        labels = [GOOD]
+        reasons: list[tuple[str, ...]] = [()]  # the expert has none
         for c in cands.candidates:
             d = self.judge(ego_to_world(pose_xyyaw, c), expert_w)
             labels.append(BAD if d.bad else GOOD)

@@ -400,7 +400,14 @@ encoder_window_features`) — or, by default, the ground-truth structured BEV of
             windows.append(w)
     if not windows:
         raise ValueError(f"sequence_demo_set: no usable expert window in {root}/{sequence} at frames {starts}")
-    make = features if features is not None else (lambda w: world_bev_features(gt.world, w.pose_xyyaw, spec.grid))
+    make: Callable[[DemoWindow], Tensor]
+    if features is not None:
+        make = features
+    elif gt is not None:
+        crop = gt.world
+        make = lambda w: world_bev_features(crop, w.pose_xyyaw, spec.grid)
+    else:  # ruled out on entry, before any sensor file is read
+        raise ValueError(f"sequence_demo_set: {root}/{sequence} needs features=... or ground truth (sim_gt/{sequence})")
     feats = torch.stack([_feature_tensor(make(w)) for w in windows])
     visits = torch.stack([rasterise_path(w.xy_ego, spec.grid, weighting="binary") for w in windows])
     cost = None if gt is None else torch.stack([torch.from_numpy(world_bev_cost(gt.world, w.pose_xyyaw, spec.grid))
@@ -429,4 +436,4 @@ def concat_demo_sets(sets: Sequence[DemoSet]) -> DemoSet:
     return DemoSet(spec, tuple(w for d in sets for w in d.windows), torch.cat([d.features for d in sets]),
                    torch.cat([d.expert_visits for d in sets]), torch.cat([d.start_cells for d in sets]),
                    torch.cat([d.goal_cells for d in sets]),
-                   torch.cat([d.cost for d in sets]) if all(have_cost) else None)  # fmt: skip
+                   torch.cat([d.require_cost("concat_demo_sets") for d in sets]) if all(have_cost) else None)  # fmt: skip

@@ -23,12 +23,14 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
+from typing import Protocol, cast
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from creste_lab.data.classes import Terrain
+from creste_lab.data.groundtruth import RasterLayers
 from creste_lab.geometry import BevGrid
 from creste_lab.polyline import hausdorff_m, path_cost, polyline_length_m
 from creste_lab.reward.annotations import BAD, Annotation
@@ -177,7 +179,16 @@ def _mean(integral: float, length: float) -> float:
     return integral / length if length > 0 else 0.0
 
 
-def _true_cost_per_m(world, pose_xyyaw: np.ndarray, xy_ego: np.ndarray) -> float:
+class _CostRasters(RasterLayers, Protocol):
+    """What ``world_of`` gives: ground-truth rasters with the hidden cost (the embedded world, a ``WorldCrop``)."""
+
+    @property
+    def cost(self) -> np.ndarray:
+        """(ny, nx) hidden operator cost per metre on ``grid`` (+inf lethal)."""
+        ...
+
+
+def _true_cost_per_m(world: _CostRasters, pose_xyyaw: np.ndarray, xy_ego: np.ndarray) -> float:
     xy = ego_to_world(pose_xyyaw, xy_ego)
     length = polyline_length_m(xy)
     return _mean(path_cost(world.grid, world.cost, xy), length)
@@ -400,9 +411,9 @@ def cost_by_range(reward: Tensor | np.ndarray, demos: DemoSet, world_of: Callabl
     from creste_lab.reward.bev_inputs import world_bev_terrain
 
     r = reward.detach().cpu().numpy() if isinstance(reward, Tensor) else np.asarray(reward)
-    cost = demos.require_cost("cost_by_range")
-    if r.shape != tuple(cost.shape):
-        raise ValueError(f"cost_by_range: reward {r.shape} must match the demos' cost {tuple(cost.shape)}")
+    hidden = demos.require_cost("cost_by_range")
+    if r.shape != tuple(hidden.shape):
+        raise ValueError(f"cost_by_range: reward {r.shape} must match the demos' cost {tuple(hidden.shape)}")
     fov = demos.spec.fov_mask()
     xy = demos.grid.cell_centres()[fov]
     rng_m = np.hypot(xy[:, 0], xy[:, 1])
@@ -446,11 +457,13 @@ def evaluate_reward(
     Returns:
         A :class:`RewardReport`.
     """
+    # world_of gives ground-truth rasters (see Args); its callers type it loosely, as returning object.
+    rasters_of = cast(Callable[[str], _CostRasters], world_of)
     paths, reached = planned_paths(reward, demos, cfg)
     haus, regrets, rel, lethal = [], [], [], 0
     for p, w in zip(paths, demos.windows):
         haus.append(hausdorff_m(p, w.path_ego, resolution_m=0.05))
-        world = world_of(w.area)
+        world = rasters_of(w.area)
         c_plan = path_cost(world.grid, world.cost, ego_to_world(w.pose_xyyaw, p))
         c_exp = path_cost(world.grid, world.cost, ego_to_world(w.pose_xyyaw, w.path_ego))
         if not math.isfinite(c_plan):
@@ -467,14 +480,14 @@ def evaluate_reward(
                 continue
             cost = _minmax_cost(reward[k], fov)  # one costmap per window, each path integrated once
             w = demos.windows[k]
-            world = world_of(w.area)
-            paths = ann.trajectories  # the expert first
-            integral = [_path_cost_integral(cost, t, demos.grid) for t in paths]
+            world = rasters_of(w.area)
+            trajs = ann.trajectories  # the expert first
+            integral = [_path_cost_integral(cost, t, demos.grid) for t in trajs]
             learned = [_mean(*x) for x in integral]
-            true = [_true_cost_per_m(world, w.pose_xyyaw, t) for t in paths]
-            p, q = _between_pairs(true[1:], learned[1:])
-            between_pairs += p
-            between_correct += q
+            true = [_true_cost_per_m(world, w.pose_xyyaw, t) for t in trajs]
+            n_pairs, n_correct = _between_pairs(true[1:], learned[1:])
+            between_pairs += n_pairs
+            between_correct += n_correct
             for i in np.flatnonzero(np.asarray(ann.labels) == BAD).tolist():
                 pairs += 1
                 correct += int(integral[0][0] < integral[i][0])  # the expert scores strictly above the candidate

@@ -136,13 +136,12 @@ def irl_visitation_loss(
         if v.shape != reward.shape:
             raise ValueError(f"irl_visitation_loss: {name} {tuple(v.shape)} must match reward {tuple(reward.shape)}")
     m = None if mask is None else mask.to(reward.dtype)
-    rho_s_needed = cf_visits is not None
-    if rho_s_needed and has_cf is None:
+    if cf_visits is not None and has_cf is None:
         has_cf = cf_visits.sum(dim=(1, 2)) > 0
     if normalize:
         rho_e = normalize_visits(expert_visits.detach().to(reward.dtype), m)
         rho_pi = normalize_visits(policy_visits.detach().to(reward.dtype), m)
-        rho_s = normalize_visits(cf_visits.detach().to(reward.dtype), m) if rho_s_needed else None
+        rho_s = normalize_visits(cf_visits.detach().to(reward.dtype), m) if cf_visits is not None else None
     else:
         def _masked(v: Tensor) -> Tensor:
             v = v.detach().to(reward.dtype)
@@ -150,7 +149,7 @@ def irl_visitation_loss(
 
         rho_e, rho_pi = _masked(expert_visits), _masked(policy_visits)
         rho_s = None
-        if rho_s_needed:
+        if cf_visits is not None:
             rho_s = normalize_visits(_masked(cf_visits)) * rho_pi.sum(dim=(1, 2), keepdim=True)
     rho_mix = mix_visitation(rho_pi, rho_s, alpha, has_cf)
     r = reward if m is None else reward * m
@@ -261,7 +260,7 @@ def counterfactual_ranking_loss(
     w = cf_weights.detach().to(reward.dtype)
     if cf_levels is not None and tuple(cf_levels.shape) != tuple(w.shape):
         raise ValueError(f"counterfactual_ranking_loss: cf_levels {tuple(cf_levels.shape)} must be {tuple(w.shape)}")
-    gap = 0.0
+    gap: float | Tensor = 0.0
     if margin > 0:
         gap = margin * (torch.ones_like(w) if cf_levels is None else cf_levels.detach().to(reward.dtype))
     per = (w * torch.nn.functional.softplus((r_k - r_e[:, None] + gap) / temperature)).sum(1)

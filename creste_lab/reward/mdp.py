@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -455,6 +456,7 @@ def _svi_autograd(
         Q = F.conv2d(U[:, None], K, padding=1) + r_u[:, None]  # zero padding = exit worth U = 0
         U_new = temperature * torch.logsumexp(Q / temperature, dim=1)
         if goal_mask is not None:
+            assert goal_u is not None  # soft_value_iteration passes the goal value with a goal mask
             U_new = torch.where(goal_mask, goal_u, U_new)
         residual = (U_new - U).detach().abs().amax(dim=(1, 2))
         U = U_new
@@ -516,7 +518,7 @@ def _svi_buffered(
         if check or k == max_iters:
             residual = (inner[1 - cur] - inner[cur]).abs().amax(dim=(1, 2))
         cur = 1 - cur
-        if check and bool((residual <= tol).all()):
+        if check and tol is not None and bool((residual <= tol).all()):  # (check implies a tol)
             break
     return Q, inner[cur].clone(), k, residual
 
@@ -556,7 +558,7 @@ def soft_value_iteration_reference(
     k = 0
     for k in range(1, max_iters + 1):
         Q = [[[[None] * W for _ in range(H)] for _ in range(NUM_ACTIONS)] for _ in range(B)]
-        V_new = [[[None] * W for _ in range(H)] for _ in range(B)]
+        V_new: list[list[list[Tensor | None]]] = [[[None] * W for _ in range(H)] for _ in range(B)]
         for b in range(B):
             for i in range(H):
                 for j in range(W):
@@ -567,7 +569,7 @@ def soft_value_iteration_reference(
                             Q[b][a][i][j] = v_goal[b] - temperature * _LOG_A
                         continue
                     for a in range(NUM_ACTIONS):
-                        expected = 0.0
+                        expected: float | Tensor = 0.0
                         for turn, p in outcomes:
                             dr, dc = ACTION_DELTAS[(a + turn) % NUM_ACTIONS]
                             ii, jj = i + dr, j + dc
@@ -576,11 +578,13 @@ def soft_value_iteration_reference(
                         Q[b][a][i][j] = reward[b, i, j] + discount * expected
                     q = torch.stack([Q[b][a][i][j] for a in range(NUM_ACTIONS)])
                     V_new[b][i][j] = temperature * torch.logsumexp(q / temperature, dim=0)
+        # The sweep above set every cell (goal or backup), so no None placeholder is left.
+        V_filled = cast(list[list[list[Tensor]]], V_new)
         residual = [
-            max(abs(float(V_new[b][i][j].detach()) - float(V[b][i][j].detach())) for i in range(H) for j in range(W))
+            max(abs(float(V_filled[b][i][j].detach()) - float(V[b][i][j].detach())) for i in range(H) for j in range(W))
             for b in range(B)
         ]
-        V = V_new
+        V = V_filled
         if tol is not None and k % check_every == 0 and max(residual) <= tol:
             break
 
@@ -834,10 +838,9 @@ def state_visitation_reference(
                             total[b][i][j] = m[b][i][j]  # arrivals, counted once
                     else:
                         total[b][i][j] += m[b][i][j]
-    kw = dict(dtype=start_dist.dtype, device=start_dist.device)
+    as_t = lambda x: torch.tensor(x, dtype=start_dist.dtype, device=start_dist.device)
     return Visitation(
-        total=torch.tensor(total, **kw), lost=torch.tensor(lost, **kw), absorbed=torch.tensor(absorbed, **kw),
-        per_step=torch.tensor(steps, **kw) if return_per_step else None,
+        total=as_t(total), lost=as_t(lost), absorbed=as_t(absorbed), per_step=as_t(steps) if return_per_step else None,
     )
 
 

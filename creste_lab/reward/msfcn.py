@@ -30,6 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from creste_lab.geometry import BevGrid
 from creste_lab.reward.config import MsfcnConfig
 
 __all__ = ["ConvLayer", "KERNELS", "MultiScaleFCN"]
@@ -70,6 +71,13 @@ class MultiScaleFCN(nn.Module):
         >>> net(torch.zeros(2, 17, 8, 16)).shape
         torch.Size([2, 8, 16])
     """
+
+    # Declared, not set here: a fresh network has neither (readers use ``getattr(model, name, None)``).
+    cost_calibration: tuple[float, float] | None
+    """Fixed reward range of :func:`~creste_lab.reward.train.calibrate_cost` (set by training and
+    :func:`~creste_lab.reward.train.load_checkpoint`)."""
+    grid: BevGrid | None
+    """The reward grid the network was trained on (set by training and ``load_checkpoint``)."""
 
     def __init__(self, in_channels: int, config: MsfcnConfig | None = None) -> None:
         """Build the network.

@@ -606,12 +606,14 @@ def train_objectworld(
     N, T = world.size, demos.length
     if demos.num_states != world.mdp.num_states:
         raise ValueError(f"demos have {demos.num_states} states, the world {world.mdp.num_states}")
+    inputs: Callable[[Objectworld], np.ndarray]
     if cfg.model in ("msfcn", "pointwise"):
         scale, transform = cfg.feature_scale, cfg.feature_transform
 
-        def inputs(w: Objectworld) -> np.ndarray:
+        def continuous_inputs(w: Objectworld) -> np.ndarray:
             return continuous_features(w, scale, transform)
 
+        inputs = continuous_inputs
     else:
         inputs = discrete_features
     x = torch.as_tensor(inputs(world), dtype=torch.float32)[None]

@@ -40,6 +40,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Literal, overload
 
 import numpy as np
 import scipy.sparse as sp
@@ -511,6 +512,27 @@ def finite_horizon_soft_policy(
 # --------------------------------------------------------------------------------------------
 # Visitation
 # --------------------------------------------------------------------------------------------
+
+
+@overload
+def state_visitation(
+    mdp: TabularMDP, policy: np.ndarray, start: np.ndarray, horizon: int, *, discount: float | None = ...,
+    return_per_step: Literal[False] = ...,
+) -> np.ndarray: ...
+
+
+@overload
+def state_visitation(
+    mdp: TabularMDP, policy: np.ndarray, start: np.ndarray, horizon: int, *, discount: float | None = ...,
+    return_per_step: Literal[True],
+) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+@overload
+def state_visitation(
+    mdp: TabularMDP, policy: np.ndarray, start: np.ndarray, horizon: int, *, discount: float | None = ...,
+    return_per_step: bool,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]: ...
 
 
 def state_visitation(

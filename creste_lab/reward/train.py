@@ -18,6 +18,7 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -112,7 +113,7 @@ def train_reward_model(
         raise ValueError(f"cf_visits must be {tuple(demos.expert_visits.shape)}, got {tuple(cf_visits.shape)}")
     if (cf_paths is None) != (cf_weights is None):
         raise ValueError("train_reward_model: cf_paths and cf_weights go together")
-    if cf_paths is not None:
+    if cf_paths is not None and cf_weights is not None:  # both or neither (checked above)
         H, W = demos.expert_visits.shape[1:]
         if cf_paths.ndim != 4 or cf_paths.shape[0] != N or tuple(cf_paths.shape[2:]) != (H, W):
             raise ValueError(f"cf_paths must be ({N}, K, {H}, {W}), got {tuple(cf_paths.shape)}")
@@ -324,7 +325,8 @@ def load_checkpoint(out_dir: Path) -> MultiScaleFCN:
         raise ValueError(f"{out_dir / 'reward.json'}: format {meta.get('format')!r}, expected {CHECKPOINT_FORMAT!r}")
     fields = dict(meta["msfcn"])
     fields.setdefault("norm", "batch")  # checkpoints written before the option existed are BatchNorm networks
-    cfg = MsfcnConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
+    kwargs: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()}  # as JSON read
+    cfg = MsfcnConfig(**kwargs)
     model = MultiScaleFCN(int(meta["in_channels"]), cfg)
     model.load_state_dict(st_load((out_dir / "reward.safetensors").read_bytes()))
     cal = meta.get("cost_calibration")
