@@ -635,45 +635,159 @@ def run_comparison(
     Methods ``creste`` / ``creste_nocf`` missing from ``reward_models`` are reported as "n/a". With
     ``mission_config`` given, ``goal_weight`` and ``preemptive_operator`` are not applied to it.
     """
+    _check_arguments(methods, {"seeds": seeds, "missions_per_area": missions_per_area,
+                               "long_mission_seeds": long_mission_seeds, "n_boot": n_boot})  # fmt: skip
+    t_start = time.perf_counter()
+    plan = _plan_comparison(
+        out_dir, areas=areas, methods=methods, seed=seed, seeds=seeds, missions_per_area=missions_per_area,
+        mission_length_m=mission_length_m, long_mission=long_mission, long_mission_min_m=long_mission_min_m,
+        long_mission_seeds=long_mission_seeds, world_resolution_m=world_resolution_m, preset=preset,
+        goal_weight=goal_weight, preemptive_operator=preemptive_operator, sensor=sensor, mission_config=mission_config,
+        reward_models=reward_models,
+    )  # fmt: skip
+    log.info("evaluate: %d runs (%d scopes, methods %s) on %d worker(s)", len(plan.runs), len(plan.scopes),
+             plan.run_methods, workers)  # fmt: skip
+    driven = _drive_runs(plan, workers, t_start, figures=figures, replays=replays)
+    metrics = _scope_metrics(plan, driven.logs)
+
+    table = _TableOne(n_boot, seed)
+    ratios: dict[str, dict[str, tuple[float, float, float]]] = {}
+    cf_ratios: dict[str, tuple[float, float, float]] = {}
+    for label, scs in _splits(plan):
+        table.add_split(label, scs, plan, metrics)
+        to_geometric, cf = _paired_ratios(scs, metrics.per_mission, plan.run_methods, n_boot=n_boot, seed=seed)
+        if to_geometric:
+            ratios[label] = to_geometric
+        if cf is not None:
+            cf_ratios[label] = cf
+    files = _write_table1(table, plan.run_methods, ratios, cf_ratios, plan.out) if table.rows else {}
+    rows3: list[dict[str, str]] = []
+    if long_mission:
+        rows3, files3 = _table3(plan, metrics, table.pooled)
+        files |= files3
+    if driven.logs:
+        title = "Every run: one mission, one method, one seed"
+        files |= _write_tables(_run_rows(driven.logs, metrics.run), plan.out / "runs", title)
+    wall = time.perf_counter() - t_start
+    files["summary.json"] = _write_summary(plan, workers, driven, table.rows, rows3, ratios, cf_ratios, wall)
+    log.info("evaluate: %d runs in %.0f s (%.0f s with tables and figures)", len(plan.runs), driven.runs_wall_s, wall)
+    return EvaluationResult(table.rows, rows3, files, driven.figures, table.pooled, table.intervals, ratios,
+                            driven.logs, wall, cf_ratios)  # fmt: skip
+
+
+_RunKey = tuple[str, str, int, int]
+"""``(scope, method, mission, seed index)`` of a run."""
+
+
+def _check_arguments(methods: Sequence[str], counts: Mapping[str, int]) -> None:
+    """Raise ``ValueError`` on an unknown method or on a count (name → value) below 1."""
     valid = ALL_METHODS + EXTRA_METHODS
     for m in methods:
         if m not in valid:
             raise ValueError(f"evaluate: unknown method {m!r}; valid methods: {', '.join(valid)}")
-    counts = (("seeds", seeds), ("missions_per_area", missions_per_area), ("long_mission_seeds", long_mission_seeds),
-              ("n_boot", n_boot))  # fmt: skip
-    for name, v in counts:
+    for name, v in counts.items():
         if v < 1:
             raise ValueError(f"evaluate: {name} must be >= 1, got {v}")
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """The comparison's settings (after fast mode), its shared setup, the methods that run, its scopes and runs."""
+
+    out: Path
+    areas: Sequence[str]
+    methods: Sequence[str]
+    run_methods: list[str]
+    seeds: int
+    missions_per_area: int
+    mission_length_m: tuple[float, float]
+    long_min_m: float
+    long_mission_seeds: int
+    fast: bool
+    setup: _Setup
+    models: dict[str, RewardModel]
+    scopes: list[tuple[_Scope, int]]
+    runs: list[_Run]
+
+
+def _plan_comparison(
+    out_dir: Path,
+    *,
+    areas: Sequence[str],
+    methods: Sequence[str],
+    seed: int,
+    seeds: int,
+    missions_per_area: int,
+    mission_length_m: tuple[float, float],
+    long_mission: bool,
+    long_mission_min_m: float,
+    long_mission_seeds: int,
+    world_resolution_m: float,
+    preset: str,
+    goal_weight: float | None,
+    preemptive_operator: bool,
+    sensor: SensorGeometryConfig | None,
+    mission_config: MissionConfig | None,
+    reward_models: Mapping[str, RewardModel] | None,
+) -> _Plan:
+    """The :class:`_Plan` of :func:`run_comparison`'s arguments (fast mode shrinks the counts and lengths)."""
     specs = [get_area(a) for a in areas]
     fast = fast_mode()
     if fast:
         missions_per_area, mission_length_m, long_min, seeds, long_mission_seeds = 1, (40.0, 70.0), 300.0, 1, 1
     else:
         long_min = long_mission_min_m
-    t_start = time.perf_counter()
-    out = Path(out_dir)
     if mission_config is None:
-        nav = NavigatorConfig()
-        if goal_weight is not None:
-            nav = replace(nav, arcs=replace(ArcPlannerConfig(), goal_weight=float(goal_weight)))
-        mission_config = MissionConfig(navigator=nav, operator=OperatorConfig(preemptive=preemptive_operator))
+        mission_config = _default_mission_config(goal_weight, preemptive_operator)
     setup = _Setup(seed, world_resolution_m, preset, mission_config, sensor or SensorGeometryConfig(preset=preset))
     models: dict[str, RewardModel | None] = {"creste": None, "creste_nocf": None, **(reward_models or {})}
     run_methods = [m for m in methods if not (m in LEARNED_METHODS + SENSOR_METHODS and models.get(m) is None)]
-
     scopes = [(_Scope(a.name, a, missions_per_area, tuple(mission_length_m)), seeds) for a in specs]
     if long_mission:
         area = replace(LONG_MISSION_AREA, size_m=LONG_MISSION_AREA.size_m if not fast else 400.0)
         scopes.append((_Scope("long_mission", area, 1, (long_min, long_min * 1.4)), long_mission_seeds))
+    return _Plan(
+        Path(out_dir), areas, methods, run_methods, seeds, missions_per_area, mission_length_m, long_min,
+        long_mission_seeds, fast, setup, {k: v for k, v in models.items() if v is not None}, scopes,
+        _make_runs(scopes, run_methods, seed),
+    )  # fmt: skip
+
+
+def _default_mission_config(goal_weight: float | None, preemptive_operator: bool) -> MissionConfig:
+    """The default mission config, with the arc planner's ``goal_weight`` when given and the operator's preemption."""
+    nav = NavigatorConfig()
+    if goal_weight is not None:
+        nav = replace(nav, arcs=replace(ArcPlannerConfig(), goal_weight=float(goal_weight)))
+    return MissionConfig(navigator=nav, operator=OperatorConfig(preemptive=preemptive_operator))
+
+
+def _make_runs(scopes: Sequence[tuple[_Scope, int]], run_methods: Sequence[str], seed: int) -> list[_Run]:
+    """Every run (scope, mission, seed, method), the long mission's first: no idle worker at the end."""
     runs = [_Run(sc, method, k, i, seed + i) for sc, n_seeds in scopes for k in range(sc.count)
             for i in range(n_seeds) for method in run_methods]  # fmt: skip
-    runs.sort(key=lambda r: r.scope.name != "long_mission")  # the longest runs first: no idle worker at the end
-    log.info("evaluate: %d runs (%d scopes, methods %s) on %d worker(s)", len(runs), len(scopes), run_methods, workers)
-    logs: dict[tuple[str, str, int, int], MissionLog] = {}
+    runs.sort(key=lambda r: r.scope.name != "long_mission")
+    return runs
+
+
+@dataclass(frozen=True)
+class _Driven:
+    """What driving the runs gave: their logs, wall and CPU seconds per scope, the figures, the runs' wall time."""
+
+    logs: dict[_RunKey, MissionLog]
+    run_wall: dict[str, float]
+    run_cpu: dict[str, float]
+    figures: list[Path]
+    runs_wall_s: float
+
+
+def _drive_runs(plan: _Plan, workers: int, t_start: float, *, figures: bool, replays: bool) -> _Driven:
+    """Drive every run (saving its replay) and then draw the figures, in this process or over ``workers``."""
+    logs: dict[_RunKey, MissionLog] = {}
     run_wall: dict[str, float] = {}
     run_cpu: dict[str, float] = {}
     figs: list[Path] = []
-    with _Executor(workers, setup, {k: v for k, v in models.items() if v is not None}) as ex:
+    runs = plan.runs
+    with _Executor(workers, plan.setup, plan.models) as ex:
         for n_done, (run, mlog, wall, cpu) in enumerate(ex.map(_run_one, runs), 1):
             logs[(run.scope.name, run.method, run.mission, run.seed_index)] = mlog
             run_wall[run.scope.name] = run_wall.get(run.scope.name, 0.0) + wall
@@ -681,28 +795,49 @@ def run_comparison(
             if n_done % max(1, len(runs) // 20) == 0 or n_done == len(runs):
                 log.info("evaluate: %d/%d runs done, %.0f s", n_done, len(runs), time.perf_counter() - t_start)
             if replays:
-                save_replay(mlog, out / "replays" / run.scope.name / f"{run.method}_{run.mission}_s{run.seed_index}")
+                stem = plan.out / "replays" / run.scope.name / f"{run.method}_{run.mission}_s{run.seed_index}"
+                save_replay(mlog, stem)
         t_runs = time.perf_counter() - t_start
         if figures:
-            jobs = []
-            for sc, _n in scopes:
-                for k in range(sc.count):
-                    per = {m: logs[(sc.name, m, k, 0)] for m in run_methods if (sc.name, m, k, 0) in logs}
-                    if per:
-                        name = next(iter(per.values())).mission.name
-                        jobs.append((sc, k, per, out / "figures" / sc.name / f"{name}.png"))
-            figs = list(ex.map(_figure_one, jobs))
+            figs = list(ex.map(_figure_one, _figure_jobs(plan, logs)))
+    return _Driven(logs, run_wall, run_cpu, figs, t_runs)
 
+
+def _figure_jobs(
+    plan: _Plan, logs: Mapping[_RunKey, MissionLog]
+) -> list[tuple[_Scope, int, dict[str, MissionLog], Path]]:
+    """The figure jobs of :func:`_figure_one`: per mission, the first seed's log of every method and the PNG path."""
+    jobs = []
+    for sc, _n in plan.scopes:
+        for k in range(sc.count):
+            per = {m: logs[(sc.name, m, k, 0)] for m in plan.run_methods if (sc.name, m, k, 0) in logs}
+            if per:
+                name = next(iter(per.values())).mission.name
+                jobs.append((sc, k, per, plan.out / "figures" / sc.name / f"{name}.png"))
+    return jobs
+
+
+@dataclass(frozen=True)
+class _ScopeMetrics:
+    """Metrics per run, per scope and method (per mission with its seeds pooled, and per run), and route lengths."""
+
+    run: dict[_RunKey, MissionMetrics]
+    per_mission: dict[str, dict[str, list[MissionMetrics]]]
+    per_run: dict[str, dict[str, list[MissionMetrics]]]
+    route_len: dict[str, float]
+    n_seeds: dict[str, int]
+
+
+def _scope_metrics(plan: _Plan, logs: Mapping[_RunKey, MissionLog]) -> _ScopeMetrics:
+    """The :class:`_ScopeMetrics` of the runs' logs."""
     missions_of: dict[str, dict[int, Mission]] = {}
     for (sc_name, _method, k, _i), mlog in logs.items():
         missions_of.setdefault(sc_name, {})[k] = mlog.mission
-
-    # Per-mission metrics (seeds pooled), per scope and method.
     per_mission: dict[str, dict[str, list[MissionMetrics]]] = {}
     per_run: dict[str, dict[str, list[MissionMetrics]]] = {}
     run_metrics = {key: mission_metrics(mlog) for key, mlog in logs.items()}
-    for sc, n_seeds in scopes:
-        for method in run_methods:
+    for sc, n_seeds in plan.scopes:
+        for method in plan.run_methods:
             ms, rs = [], []
             for k in range(sc.count):
                 mk = [run_metrics[(sc.name, method, k, i)] for i in range(n_seeds)]
@@ -710,115 +845,145 @@ def run_comparison(
                 ms.append(aggregate(mk))
             per_mission.setdefault(sc.name, {})[method] = ms
             per_run.setdefault(sc.name, {})[method] = rs
+    scopes = plan.scopes
     route_len = {sc.name: float(sum(m.length_m for m in missions_of.get(sc.name, {}).values())) for sc, _ in scopes}
-    n_seeds_of = {sc.name: n for sc, n in scopes}
+    return _ScopeMetrics(run_metrics, per_mission, per_run, route_len, {sc.name: n for sc, n in scopes})
 
-    rows: list[dict[str, str]] = []
-    numeric: list[dict] = []
-    pooled: dict[str, dict[str, MissionMetrics]] = {}
-    intervals: dict[str, dict[str, dict[str, tuple[float, float]]]] = {}
-    ratios: dict[str, dict[str, tuple[float, float, float]]] = {}
-    cf_ratios: dict[str, tuple[float, float, float]] = {}
-    area_scopes = [sc for sc, _ in scopes if sc.name != "long_mission"]
 
-    def add_row(
-        scope: str, key: str, split: str, method: str, unit: list[MissionMetrics] | None, strata: list | None,
-        runs_: list[MissionMetrics] | None, route_m: float, missions: str,
-    ) -> None:  # fmt: skip
-        """One Table I row (``scope`` as written, results kept under ``key``); ``unit=None``: n/a."""
-        if unit is None:
-            rows.append(_row(scope, split, method, None, None, route_m, missions))
-            numeric.append({"split": split, "area": scope, "method": method, "metrics": None})
-            return
-        agg = aggregate(runs_)
-        ci = bootstrap_intervals(unit, strata=strata, n_boot=n_boot, seed=seed) if len(unit) > 1 else {}
-        pooled.setdefault(key, {})[method] = agg
-        intervals.setdefault(key, {})[method] = ci
-        rows.append(_row(scope, split, method, agg, ci, route_m, missions))
-        numeric.append({"split": split, "area": scope, "method": method, "metrics": _numeric(agg, ci)})
-
+def _splits(plan: _Plan) -> Iterator[tuple[str, list[_Scope]]]:
+    """The splits that have areas, in table order: their label and their area scopes."""
+    area_scopes = [sc for sc, _ in plan.scopes if sc.name != "long_mission"]
     for split in ("train", "heldout"):
         scs = [sc for sc in area_scopes if sc.area.split == split]
-        if not scs:
-            continue
-        label = _SPLIT_NAME[split]
-        for method in methods:
-            have = method in run_methods
+        if scs:
+            yield _SPLIT_NAME[split], scs
+
+
+class _TableOne:
+    """Table I under construction: its rows as written and as numbers, and the pooled metrics and intervals."""
+
+    def __init__(self, n_boot: int, seed: int) -> None:
+        self.n_boot, self.seed = n_boot, seed
+        self.rows: list[dict[str, str]] = []
+        self.numeric: list[dict] = []
+        self.pooled: dict[str, dict[str, MissionMetrics]] = {}
+        self.intervals: dict[str, dict[str, dict[str, tuple[float, float]]]] = {}
+
+    def add(
+        self, scope: str, key: str, split: str, method: str, unit: list[MissionMetrics] | None, strata: list | None,
+        runs: list[MissionMetrics] | None, route_m: float, missions: str,
+    ) -> None:  # fmt: skip
+        """One row (``scope`` as written, results kept under ``key``); ``unit=None``: n/a."""
+        if unit is None:
+            self.rows.append(_row(scope, split, method, None, None, route_m, missions))
+            self.numeric.append({"split": split, "area": scope, "method": method, "metrics": None})
+            return
+        agg = aggregate(runs)
+        ci = bootstrap_intervals(unit, strata=strata, n_boot=self.n_boot, seed=self.seed) if len(unit) > 1 else {}
+        self.pooled.setdefault(key, {})[method] = agg
+        self.intervals.setdefault(key, {})[method] = ci
+        self.rows.append(_row(scope, split, method, agg, ci, route_m, missions))
+        self.numeric.append({"split": split, "area": scope, "method": method, "metrics": _numeric(agg, ci)})
+
+    def add_split(self, label: str, scs: Sequence[_Scope], plan: _Plan, metrics: _ScopeMetrics) -> None:
+        """A split's rows: per method, one per area and one pooled ("all"); n/a for the methods that did not run."""
+        per_mission, per_run, route_len = metrics.per_mission, metrics.per_run, metrics.route_len
+        for method in plan.methods:
+            have = method in plan.run_methods
             for sc in scs:
-                add_row(sc.name, sc.name, label, method, per_mission[sc.name][method] if have else None, None,
-                        per_run[sc.name][method] if have else None, route_len[sc.name],
-                        f"{sc.count}x{n_seeds_of[sc.name]}")  # fmt: skip
+                self.add(sc.name, sc.name, label, method, per_mission[sc.name][method] if have else None, None,
+                         per_run[sc.name][method] if have else None, route_len[sc.name],
+                         f"{sc.count}x{metrics.n_seeds[sc.name]}")  # fmt: skip
             unit = [x for sc in scs for x in per_mission[sc.name][method]] if have else None
             strata = [sc.name for sc in scs for _ in range(sc.count)]
             rs = [x for sc in scs for x in per_run[sc.name][method]] if have else None
-            add_row("all", label, label, method, unit, strata, rs, sum(route_len[sc.name] for sc in scs),
-                    f"{sum(sc.count for sc in scs)}x{seeds}")  # fmt: skip
-        strata = [sc.name for sc in scs for _ in range(sc.count)]
-        if "geometric" in run_methods:
-            base = [x for sc in scs for x in per_mission[sc.name]["geometric"]]
-            for method in run_methods:
-                if method != "geometric":
-                    mine = [x for sc in scs for x in per_mission[sc.name][method]]
-                    ratios.setdefault(label, {})[method] = bootstrap_ratio(
-                        mine, base, strata=strata, n_boot=n_boot, seed=seed
-                    )
-        if "creste" in run_methods and "creste_nocf" in run_methods:
-            # what the counterfactuals add, paired on the same missions (below 1: fewer interventions)
-            cf_ratios[label] = bootstrap_ratio([x for sc in scs for x in per_mission[sc.name]["creste"]],
-                                               [x for sc in scs for x in per_mission[sc.name]["creste_nocf"]],
-                                               strata=strata, n_boot=n_boot, seed=seed)  # fmt: skip
-    files: dict[str, Path] = {}
-    if rows:
-        title = "Table I: closed-loop missions (AST s, %S, NIR per 100 m)"
-        files |= _write_tables(rows, out / "table1", title, _TABLE_NOTES)
-        files["table1.json"] = atomic_save_json(out / "table1.json", {"rows": numeric})
-        files |= _write_reason_table(pooled, run_methods, out / "reasons")
-        if ratios or cf_ratios:
-            over = METHOD_LABELS["geometric"]
-            rrows = [{"split": sp, "method": METHOD_LABELS.get(m, m), "over": over,
-                      "NIR_ratio": _with_ci(r, (lo, hi), 2)}
-                     for sp, d in ratios.items() for m, (r, lo, hi) in d.items()]  # fmt: skip
-            rrows += [{"split": sp, "method": METHOD_LABELS["creste"], "over": METHOD_LABELS["creste_nocf"],
-                       "NIR_ratio": _with_ci(r, (lo, hi), 2)} for sp, (r, lo, hi) in cf_ratios.items()]  # fmt: skip
-            title = "NIR of one method over another on the same missions, paired bootstrap 95 %"
-            files |= _write_tables(rrows, out / "ratios", title)
+            self.add("all", label, label, method, unit, strata, rs, sum(route_len[sc.name] for sc in scs),
+                     f"{sum(sc.count for sc in scs)}x{plan.seeds}")  # fmt: skip
 
+
+def _paired_ratios(
+    scs: Sequence[_Scope], per_mission: Mapping[str, Mapping[str, list[MissionMetrics]]], run_methods: Sequence[str],
+    *, n_boot: int, seed: int,
+) -> tuple[dict[str, tuple[float, float, float]], tuple[float, float, float] | None]:  # fmt: skip
+    """A split's paired NIR ratios: ``({method: over geometric-only}, CREStE over CREStE w/o counterfactuals)``."""
+    strata = [sc.name for sc in scs for _ in range(sc.count)]
+    to_geometric: dict[str, tuple[float, float, float]] = {}
+    if "geometric" in run_methods:
+        base = [x for sc in scs for x in per_mission[sc.name]["geometric"]]
+        for method in run_methods:
+            if method != "geometric":
+                mine = [x for sc in scs for x in per_mission[sc.name][method]]
+                to_geometric[method] = bootstrap_ratio(mine, base, strata=strata, n_boot=n_boot, seed=seed)
+    cf = None
+    if "creste" in run_methods and "creste_nocf" in run_methods:
+        # what the counterfactuals add, paired on the same missions (below 1: fewer interventions)
+        cf = bootstrap_ratio([x for sc in scs for x in per_mission[sc.name]["creste"]],
+                             [x for sc in scs for x in per_mission[sc.name]["creste_nocf"]],
+                             strata=strata, n_boot=n_boot, seed=seed)  # fmt: skip
+    return to_geometric, cf
+
+
+def _write_table1(table: _TableOne, run_methods: Sequence[str], ratios: Mapping[str, Mapping[str, tuple]],
+                  cf_ratios: Mapping[str, tuple], out: Path) -> dict[str, Path]:  # fmt: skip
+    """Write Table I, the reasons table and, when there are any, the paired ratios; name → path."""
+    title = "Table I: closed-loop missions (AST s, %S, NIR per 100 m)"
+    files = _write_tables(table.rows, out / "table1", title, _TABLE_NOTES)
+    files["table1.json"] = atomic_save_json(out / "table1.json", {"rows": table.numeric})
+    files |= _write_reason_table(table.pooled, run_methods, out / "reasons")
+    if ratios or cf_ratios:
+        over = METHOD_LABELS["geometric"]
+        rrows = [{"split": sp, "method": METHOD_LABELS.get(m, m), "over": over,
+                  "NIR_ratio": _with_ci(r, (lo, hi), 2)}
+                 for sp, d in ratios.items() for m, (r, lo, hi) in d.items()]  # fmt: skip
+        rrows += [{"split": sp, "method": METHOD_LABELS["creste"], "over": METHOD_LABELS["creste_nocf"],
+                   "NIR_ratio": _with_ci(r, (lo, hi), 2)} for sp, (r, lo, hi) in cf_ratios.items()]  # fmt: skip
+        title = "NIR of one method over another on the same missions, paired bootstrap 95 %"
+        files |= _write_tables(rrows, out / "ratios", title)
+    return files
+
+
+def _table3(plan: _Plan, metrics: _ScopeMetrics, pooled: dict[str, dict[str, MissionMetrics]],
+            ) -> tuple[list[dict[str, str]], dict[str, Path]]:  # fmt: skip
+    """Write Table III (the long mission), adding its pooled metrics to ``pooled``; its rows and name → path."""
+    sc = plan.scopes[-1][0]
     rows3: list[dict[str, str]] = []
-    if long_mission:
-        sc = scopes[-1][0]
-        num3 = []
-        for method in methods:
-            have = method in run_methods
-            rs = per_run["long_mission"][method] if have else None
-            agg = aggregate(rs) if have else None
-            if agg is not None:
-                pooled.setdefault("long_mission", {})[method] = agg
-            rows3.append(_row("long_mission", _SPLIT_NAME[sc.area.split], method, agg, None, route_len["long_mission"],
-                              f"1x{long_mission_seeds}"))  # fmt: skip
-            num3.append({"method": method, "metrics": _numeric(agg, None)})
-        files |= _write_tables(rows3, out / "table3", f"Table III: one long mission (>= {long_min:.0f} m)")
-        files["table3.json"] = atomic_save_json(out / "table3.json", {"rows": num3})
+    num3 = []
+    for method in plan.methods:
+        have = method in plan.run_methods
+        rs = metrics.per_run["long_mission"][method] if have else None
+        agg = aggregate(rs) if have else None
+        if agg is not None:
+            pooled.setdefault("long_mission", {})[method] = agg
+        rows3.append(_row("long_mission", _SPLIT_NAME[sc.area.split], method, agg, None,
+                          metrics.route_len["long_mission"], f"1x{plan.long_mission_seeds}"))  # fmt: skip
+        num3.append({"method": method, "metrics": _numeric(agg, None)})
+    files = _write_tables(rows3, plan.out / "table3", f"Table III: one long mission (>= {plan.long_min_m:.0f} m)")
+    files["table3.json"] = atomic_save_json(plan.out / "table3.json", {"rows": num3})
+    return rows3, files
 
-    if logs:
-        title = "Every run: one mission, one method, one seed"
-        files |= _write_tables(_run_rows(logs, run_metrics), out / "runs", title)
-    wall = time.perf_counter() - t_start
+
+def _write_summary(
+    plan: _Plan, workers: int, driven: _Driven, rows: list[dict[str, str]], rows3: list[dict[str, str]],
+    ratios: Mapping[str, Mapping[str, tuple]], cf_ratios: Mapping[str, tuple], wall: float,
+) -> Path:  # fmt: skip
+    """Write ``summary.json``: the settings, the timings, the paired ratios and both tables."""
+    setup = plan.setup
+    run_cpu = driven.run_cpu
     summary = {
-        "seed": seed, "seeds": seeds, "areas": list(areas), "methods": list(methods), "ran": run_methods,
-        "fast_mode": fast, "missions_per_area": missions_per_area, "mission_length_m": list(mission_length_m),
-        "world_resolution_m": world_resolution_m, "preset": preset, "workers": workers,
+        "seed": setup.world_seed, "seeds": plan.seeds, "areas": list(plan.areas), "methods": list(plan.methods),
+        "ran": plan.run_methods, "fast_mode": plan.fast, "missions_per_area": plan.missions_per_area,
+        "mission_length_m": list(plan.mission_length_m), "world_resolution_m": setup.world_resolution_m,
+        "preset": setup.preset, "workers": workers,
         "goal_weight": setup.mission.navigator.arcs.goal_weight,
         "preemptive_operator": setup.mission.operator.preemptive,
         "sensor_geometry": {k: getattr(setup.sensor, k) for k in setup.sensor.__dataclass_fields__},
-        "run_wall_s_by_scope": run_wall, "run_cpu_s_by_scope": run_cpu, "run_cpu_s": sum(run_cpu.values()),
-        "runs_wall_s": t_runs, "wall_s": wall,
+        "run_wall_s_by_scope": driven.run_wall, "run_cpu_s_by_scope": run_cpu, "run_cpu_s": sum(run_cpu.values()),
+        "runs_wall_s": driven.runs_wall_s, "wall_s": wall,
         "nir_ratio_to_geometric": {sp: {m: list(v) for m, v in d.items()} for sp, d in ratios.items()},
         "nir_ratio_creste_to_nocf": {sp: list(v) for sp, v in cf_ratios.items()},
         "table1": rows, "table3": rows3,
     }  # fmt: skip
-    files["summary.json"] = atomic_save_json(out / "summary.json", _json_safe(summary))
-    log.info("evaluate: %d runs in %.0f s (%.0f s with tables and figures)", len(runs), t_runs, wall)
-    return EvaluationResult(rows, rows3, files, figs, pooled, intervals, ratios, logs, wall, cf_ratios)
+    return atomic_save_json(plan.out / "summary.json", _json_safe(summary))
 
 
 def _run_rows(logs: dict[tuple[str, str, int, int], MissionLog],

@@ -70,7 +70,7 @@ from scipy import ndimage
 
 from creste_lab.eval.costs import AgentObstacles, SimFrame, box_distance_m
 from creste_lab.planning.global_planner import WalkGraph, densify, route_local
-from creste_lab.planning.navigator import CostSource, Navigator, NavigatorConfig, NavObservation
+from creste_lab.planning.navigator import CostSource, NavCommand, Navigator, NavigatorConfig, NavObservation
 from creste_lab.polyline import arc_length_m, polyline_length_m
 from creste_lab.sim.cost import class_cost_lut, lethal_mask
 from creste_lab.sim.gps import gauss_markov_noise
@@ -997,41 +997,95 @@ def run_mission(
     Returns:
         The :class:`MissionLog`.
     """
-    sp = config.navigator.speed
-    dt = sp.dt_s
-    rp = RouteProgress(mission.route_xy_m)
-    L = rp.length_m
-    n_eval = max(1, math.ceil(L / config.eval_spacing_m - 1e-9))
-    eval_s = L * np.arange(1, n_eval + 1) / n_eval
-    eval_xy = rp.at(eval_s)
-    reached_t = np.full(n_eval, np.nan)
-    by_reset = np.zeros(n_eval, bool)
-    max_ticks = math.ceil((config.time_factor * L / sp.v_max_mps + config.time_margin_s) / dt)
-    times = np.arange(max_ticks + 1) * dt
-    ex = gauss_markov_noise(times, config.gps_sigma_m, config.gps_correlation_s, rng)
-    ey = gauss_markov_noise(times, config.gps_sigma_m, config.gps_correlation_s, rng)
-    eyaw = gauss_markov_noise(times, config.yaw_sigma_rad, config.gps_correlation_s, rng)
+    drive = _MissionDrive(world, mission, cost_source, rng, agents if agents is not None else AgentObstacles(None),
+                          config)  # fmt: skip
+    for tick in range(drive.max_ticks):
+        if drive.step(tick):
+            break
+    return drive.mission_log(method)
 
-    agents = agents if agents is not None else AgentObstacles(None)
-    nav = Navigator(cost_source, mission.subgoals_xy_m, config.navigator)
-    op = Operator(world, rp, config.operator, agents)
-    pose = np.asarray(mission.start_pose, np.float64).copy()
-    v = 0.0
-    progress = 0.0
-    op.start(0.0, progress)
-    rows: dict[str, list] = {k: [] for k in ("t", "pose", "gps", "v", "w", "mode", "arc", "kappa", "sg", "prog")}
-    interventions: list[Intervention] = []
-    distance = 0.0
-    success = False
-    goal = rp.at(L)
-    tick = 0
-    for tick in range(max_ticks):
-        t = tick * dt
-        gps = pose[:2] + np.array([ex[tick], ey[tick]])
-        obs = NavObservation(
-            t, gps, float(pose[2] + eyaw[tick]), v, SimFrame(t, float(pose[0]), float(pose[1]), float(pose[2]))
-        )
-        cmd = nav.step(obs)
+
+class _Stations:
+    """The evaluation subgoals along a route and when each was reached (module docstring)."""
+
+    def __init__(self, route: RouteProgress, config: MissionConfig) -> None:
+        """Split ``route`` into ``ceil(L / eval_spacing_m)`` equal stretches, none reached yet."""
+        L = route.length_m
+        n_eval = max(1, math.ceil(L / config.eval_spacing_m - 1e-9))
+        self.s_m = L * np.arange(1, n_eval + 1) / n_eval
+        self.xy_m = route.at(self.s_m)
+        self.reached_t = np.full(n_eval, np.nan)
+        self.by_reset = np.zeros(n_eval, bool)
+        self.goal = route.at(L)
+        self.reach_tol_m, self.goal_radius_m = config.reach_tol_m, config.goal_radius_m
+
+    def mark(self, progress_m: float, pose: np.ndarray, t_s: float, *, by_reset: bool = False) -> None:
+        """Mark the unreached subgoals ``progress_m`` passes (the goal only within its radius of ``pose``) reached."""
+        hit = (self.s_m - self.reach_tol_m <= progress_m) & np.isnan(self.reached_t)
+        hit[-1] &= bool(np.hypot(*(pose[:2] - self.goal)) <= self.goal_radius_m)
+        self.reached_t[hit] = t_s
+        if by_reset:
+            self.by_reset[hit] = True
+
+    @property
+    def goal_reached(self) -> bool:
+        """Whether the goal (the last subgoal) has been reached."""
+        return not np.isnan(self.reached_t[-1])
+
+
+class _MissionDrive:
+    """One closed-loop mission under way: the robot's state, the navigator, the operator and the log's rows."""
+
+    def __init__(self, world: World, mission: Mission, cost_source: CostSource, rng: np.random.Generator,
+                 agents: AgentObstacles, config: MissionConfig) -> None:  # fmt: skip
+        """Set up the subgoals, the time limit, the GPS and heading noise (drawn from ``rng``) and the robot at rest."""
+        self.world, self.mission, self.config = world, mission, config
+        sp = config.navigator.speed
+        self.dt = sp.dt_s
+        self.route = RouteProgress(mission.route_xy_m)
+        self.stations = _Stations(self.route, config)
+        self.max_ticks = math.ceil((config.time_factor * self.route.length_m / sp.v_max_mps + config.time_margin_s)
+                                   / self.dt)  # fmt: skip
+        times = np.arange(self.max_ticks + 1) * self.dt
+        self.ex = gauss_markov_noise(times, config.gps_sigma_m, config.gps_correlation_s, rng)
+        self.ey = gauss_markov_noise(times, config.gps_sigma_m, config.gps_correlation_s, rng)
+        self.eyaw = gauss_markov_noise(times, config.yaw_sigma_rad, config.gps_correlation_s, rng)
+        self.nav = Navigator(cost_source, mission.subgoals_xy_m, config.navigator)
+        self.op = Operator(world, self.route, config.operator, agents)
+        self.pose = np.asarray(mission.start_pose, np.float64).copy()
+        self.v = 0.0
+        self.progress = 0.0
+        self.op.start(0.0, self.progress)
+        keys = ("t", "pose", "gps", "v", "w", "mode", "arc", "kappa", "sg", "prog")
+        self.rows: dict[str, list] = {k: [] for k in keys}
+        self.interventions: list[Intervention] = []
+        self.distance = 0.0
+        self.success = False
+
+    def step(self, tick: int) -> bool:
+        """One control tick: plan, move (or intervene), count the subgoals reached; whether the goal is reached."""
+        t = tick * self.dt
+        cmd = self._command(tick, t)
+        t_next = t + self.dt
+        reason = None
+        if self.config.operator.preemptive and cmd.mode == "arc":
+            reason = self.op.check_plan(t, self.pose, cmd.curvature_m_inv, max(self.v, cmd.v_mps))
+        if reason is None:
+            reason = self._move(cmd, t_next)
+        if reason is not None:
+            self._intervene(reason, tick, t_next)
+        self.rows["prog"].append(self.progress)
+        self.stations.mark(self.progress, self.pose, t_next)
+        self.success = self.stations.goal_reached
+        return self.success
+
+    def _command(self, tick: int, t: float) -> NavCommand:
+        """The navigator's command on this tick's noisy observation, recorded in the rows."""
+        pose = self.pose
+        gps = pose[:2] + np.array([self.ex[tick], self.ey[tick]])
+        frame = SimFrame(t, float(pose[0]), float(pose[1]), float(pose[2]))
+        cmd = self.nav.step(NavObservation(t, gps, float(pose[2] + self.eyaw[tick]), self.v, frame))
+        rows = self.rows
         rows["t"].append(t)
         rows["pose"].append(pose.copy())
         rows["gps"].append(gps)
@@ -1041,50 +1095,42 @@ def run_mission(
         rows["arc"].append(-1 if cmd.arc_index is None else cmd.arc_index)
         rows["kappa"].append(cmd.curvature_m_inv)
         rows["sg"].append(cmd.subgoal_index)
-        t_next = t + dt
-        reason = None
-        if config.operator.preemptive and cmd.mode == "arc":
-            reason = op.check_plan(t, pose, cmd.curvature_m_inv, max(v, cmd.v_mps))
-        if reason is None:
-            new_pose = unicycle_step(pose, cmd.v_mps, cmd.omega_rps, dt)
-            distance += abs(cmd.v_mps) * dt
-            pose, v = new_pose, cmd.v_mps
-            s_proj, d_proj = rp.project(pose[:2], progress)
-            if d_proj <= config.lateral_m:
-                progress = max(progress, s_proj)
-            reason = op.check(t_next, pose, v, cmd.mode, progress, dt)
-        if reason is not None:
-            fault = op.fault_of(reason[0], reason[1], t_next, v)
-            before = (float(pose[0]), float(pose[1]))
-            pose, s_new = op.reset_pose(t_next, progress)
-            v = 0.0
-            skipped = (eval_s - config.reach_tol_m <= s_new) & np.isnan(reached_t)
-            skipped[-1] &= bool(np.hypot(*(pose[:2] - goal)) <= config.goal_radius_m)
-            reached_t[skipped] = t_next
-            by_reset[skipped] = True
-            progress = max(progress, s_new)
-            op.start(t_next, progress)
-            interventions.append(
-                Intervention(t_next, tick, reason[0], reason[1], before, (float(pose[0]), float(pose[1])), s_new, fault)
-            )
-            log.debug(
-                "intervention %s (%s, %s) at t=%.1f s, station %.1f m", reason[0], reason[1], fault, t_next, s_new
-            )
-        rows["prog"].append(progress)
-        newly = (eval_s - config.reach_tol_m <= progress) & np.isnan(reached_t)
-        newly[-1] &= bool(np.hypot(*(pose[:2] - goal)) <= config.goal_radius_m)
-        reached_t[newly] = t_next
-        if not np.isnan(reached_t[-1]):
-            success = True
-            break
-    T = len(rows["t"])
-    return MissionLog(
-        mission=mission, method=method, world_name=world.name,
-        t_s=np.asarray(rows["t"], np.float64), pose=np.asarray(rows["pose"], np.float64).reshape(T, 3),
-        gps_xy_m=np.asarray(rows["gps"], np.float64).reshape(T, 2), v_mps=np.asarray(rows["v"], np.float64),
-        omega_rps=np.asarray(rows["w"], np.float64), mode=np.asarray(rows["mode"], np.int8),
-        arc_index=np.asarray(rows["arc"], np.int16), curvature_m_inv=np.asarray(rows["kappa"], np.float64),
-        subgoal_index=np.asarray(rows["sg"], np.int32), progress_m=np.asarray(rows["prog"], np.float64),
-        eval_stations_m=eval_s, eval_xy_m=eval_xy, reached_t_s=reached_t, reached_by_reset=by_reset,
-        interventions=tuple(interventions), distance_m=float(distance), duration_s=float(T * dt), success=success,
-    )  # fmt: skip
+        return cmd
+
+    def _move(self, cmd: NavCommand, t_next: float) -> tuple[str, str] | None:
+        """Drive the command for a tick, update the progress; the operator's reason to intervene, if any."""
+        self.pose = unicycle_step(self.pose, cmd.v_mps, cmd.omega_rps, self.dt)
+        self.distance += abs(cmd.v_mps) * self.dt
+        self.v = cmd.v_mps
+        s_proj, d_proj = self.route.project(self.pose[:2], self.progress)
+        if d_proj <= self.config.lateral_m:
+            self.progress = max(self.progress, s_proj)
+        return self.op.check(t_next, self.pose, self.v, cmd.mode, self.progress, self.dt)
+
+    def _intervene(self, reason: tuple[str, str], tick: int, t_next: float) -> None:
+        """The operator's intervention: its fault, the reset onto the route, the subgoals it skips, the record."""
+        fault = self.op.fault_of(reason[0], reason[1], t_next, self.v)
+        before = (float(self.pose[0]), float(self.pose[1]))
+        self.pose, s_new = self.op.reset_pose(t_next, self.progress)
+        self.v = 0.0
+        self.stations.mark(s_new, self.pose, t_next, by_reset=True)
+        self.progress = max(self.progress, s_new)
+        self.op.start(t_next, self.progress)
+        after = (float(self.pose[0]), float(self.pose[1]))
+        self.interventions.append(Intervention(t_next, tick, reason[0], reason[1], before, after, s_new, fault))
+        log.debug("intervention %s (%s, %s) at t=%.1f s, station %.1f m", reason[0], reason[1], fault, t_next, s_new)
+
+    def mission_log(self, method: str) -> MissionLog:
+        """The :class:`MissionLog` of the ticks driven so far (``method`` as its name)."""
+        rows, st, T = self.rows, self.stations, len(self.rows["t"])
+        return MissionLog(
+            mission=self.mission, method=method, world_name=self.world.name,
+            t_s=np.asarray(rows["t"], np.float64), pose=np.asarray(rows["pose"], np.float64).reshape(T, 3),
+            gps_xy_m=np.asarray(rows["gps"], np.float64).reshape(T, 2), v_mps=np.asarray(rows["v"], np.float64),
+            omega_rps=np.asarray(rows["w"], np.float64), mode=np.asarray(rows["mode"], np.int8),
+            arc_index=np.asarray(rows["arc"], np.int16), curvature_m_inv=np.asarray(rows["kappa"], np.float64),
+            subgoal_index=np.asarray(rows["sg"], np.int32), progress_m=np.asarray(rows["prog"], np.float64),
+            eval_stations_m=st.s_m, eval_xy_m=st.xy_m, reached_t_s=st.reached_t, reached_by_reset=st.by_reset,
+            interventions=tuple(self.interventions), distance_m=float(self.distance), duration_s=float(T * self.dt),
+            success=self.success,
+        )  # fmt: skip
