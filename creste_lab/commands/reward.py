@@ -92,7 +92,7 @@ def train_reward(
     atomic_save_json(out / "config.json", {"reward": dataclasses.replace(cfg, irl=irl).to_dict(), "preset": preset,
                                            "areas": list(areas), "seed": seed, "windows": len(demos)})  # fmt: skip
     train_reward_model(demos, irl, cfg.msfcn, generator=torch.Generator().manual_seed(seed), **cf_kwargs,
-                       out_dir=out, progress=progress)  # fmt: skip
+                       out_dir=out, config=dataclasses.replace(cfg, irl=irl), progress=progress)  # fmt: skip
     return out
 
 

@@ -352,7 +352,7 @@ def run_active_learning(
     a = cfg.active
     sub = (lambda name: None if out_dir is None else Path(out_dir) / name)
     phase1 = train_reward_model(demos, phase1_irl(cfg), cfg.msfcn, generator=generator, encoder=encoder,
-                                out_dir=sub("phase1"), progress=progress)  # fmt: skip
+                                out_dir=sub("phase1"), config=cfg, progress=progress)  # fmt: skip
     result = ActiveResult(phase1)
     current = phase1.model
     for i in range(a.rounds):
@@ -370,7 +370,7 @@ def run_active_learning(
                     int(cf.has_cf.sum()))  # fmt: skip
         init = copy.deepcopy(current).train() if a.phase3_init == "warm" else None
         train = train_reward_model(demos, irl3, cfg.msfcn, generator=generator, **cf.train_kwargs(), encoder=encoder,
-                                   model=init, out_dir=sub(f"round{i}"), progress=progress)  # fmt: skip
+                                   model=init, out_dir=sub(f"round{i}"), config=cfg, progress=progress)  # fmt: skip
         num_bad = sum(len(ann.bad) for ann in store.load_many([demos.key(k) for k in range(len(demos))]).values())
         result.rounds.append(RoundResult(tuple(demos.key(k) for k in idx.tolist()), dev, num_bad, train))
         current = train.model

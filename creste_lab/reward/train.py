@@ -29,7 +29,7 @@ from tqdm.auto import tqdm
 
 from creste_lab.data.atomic import atomic_save_json, atomic_write_bytes, atomic_write_text
 from creste_lab.geometry import BevGrid
-from creste_lab.reward.config import IrlConfig, MsfcnConfig
+from creste_lab.reward.config import IrlConfig, MsfcnConfig, RewardConfig
 from creste_lab.reward.demos import DemoSet
 from creste_lab.reward.irl import irl_step
 from creste_lab.reward.msfcn import MultiScaleFCN
@@ -81,6 +81,7 @@ def train_reward_model(
     encoder: nn.Module | None = None,
     model: MultiScaleFCN | None = None,
     out_dir: Path | None = None,
+    config: RewardConfig | None = None,
     progress: bool = False,
 ) -> TrainResult:
     """Train r_φ by counterfactual MaxEnt IRL on a demonstration set.
@@ -100,6 +101,7 @@ def train_reward_model(
         out_dir: where to write ``reward.safetensors``, ``reward.json``, ``metrics.csv`` and the per-epoch
             :data:`STATE_FILE` (None: nothing). A state left there by a killed run of the same settings
             and data is resumed after its last finished epoch.
+        config: the whole reward configuration, recorded in the checkpoint (:func:`save_checkpoint`).
         progress: show a tqdm bar.
 
     Returns:
@@ -184,7 +186,7 @@ def train_reward_model(
     model.cost_calibration = calibrate_cost(model, demos, encoder=encoder)
     model.grid = demos.grid
     if out_dir is not None:
-        save_checkpoint(model, Path(out_dir), extra={"irl": irl.__dict__, "epochs_done": irl.epochs})
+        save_checkpoint(model, Path(out_dir), extra={"irl": irl.__dict__, "epochs_done": irl.epochs}, config=config)
     return TrainResult(model, history)
 
 
@@ -279,12 +281,15 @@ def _write_metrics(path: Path, history: list[dict[str, float]]) -> None:
     atomic_write_text(path, buf.getvalue())
 
 
-def save_checkpoint(model: MultiScaleFCN, out_dir: Path, *, extra: dict | None = None, grid: BevGrid | None = None) -> Path:
+def save_checkpoint(model: MultiScaleFCN, out_dir: Path, *, extra: dict | None = None, grid: BevGrid | None = None,
+                    config: RewardConfig | None = None) -> Path:  # fmt: skip
     """Write ``reward.safetensors`` (weights and BN buffers) and ``reward.json`` (architecture + ``extra``).
 
     Both writes are atomic; the JSON is written last, so a readable JSON implies complete weights. ``grid`` (default:
     the model's ``grid`` attribute, set by :func:`load_checkpoint` and training) is the reward grid the network was
-    trained on; the runtime refuses a checkpoint whose grid differs from its own.
+    trained on; the runtime refuses a checkpoint whose grid differs from its own. ``config``: the whole reward
+    configuration it was trained with (preset, network, IRL, demonstrations, counterfactuals, annotator, phases),
+    recorded as ``reward.json["config"]`` (:meth:`~creste_lab.reward.config.RewardConfig.from_dict` reads it back).
 
     Returns:
         The JSON path.
@@ -296,7 +301,8 @@ def save_checkpoint(model: MultiScaleFCN, out_dir: Path, *, extra: dict | None =
     grid = grid if grid is not None else getattr(model, "grid", None)
     meta = {"format": CHECKPOINT_FORMAT, "in_channels": model.in_channels, "msfcn": model.config.__dict__,
             "cost_calibration": getattr(model, "cost_calibration", None), "extra": extra or {},
-            "grid": None if grid is None else dataclasses.asdict(grid)}  # fmt: skip
+            "grid": None if grid is None else dataclasses.asdict(grid),
+            "config": None if config is None else config.to_dict()}  # fmt: skip
     return atomic_save_json(out_dir / "reward.json", json.loads(json.dumps(meta, default=_jsonable)))
 
 

@@ -212,8 +212,8 @@ def train_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str 
              "sequences": [f"{r}:{s}" for r, s in sequences],
              "annotator": "simulated" if simulated else "the annotation store (a person)"}  # fmt: skip
     final = res.rounds[-1].train.model if res.rounds else res.phase1.model
-    save_checkpoint(res.phase1.model, out / "reward_nocf", extra={**extra, "phase": "I (no counterfactuals)"})
-    save_checkpoint(final, out / "reward", extra={**extra, "phase": "III (counterfactuals)"})
+    save_checkpoint(res.phase1.model, out / "reward_nocf", extra={**extra, "phase": "I (no counterfactuals)"}, config=cfg)
+    save_checkpoint(final, out / "reward", extra={**extra, "phase": "III (counterfactuals)"}, config=cfg)
     report: dict = {"windows": len(demos), "annotated_windows": sum(demos.key(k) in store for k in range(len(demos))),
                     "bad_counterfactuals": res.rounds[-1].num_bad if res.rounds else 0,
                     "to_label": [f"{s}:{f}" for s, f in sorted({k for r in res.rounds for k in r.selected if k not in store})]}
@@ -268,7 +268,7 @@ def distill_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[st
         extra = {"input": "encoder y_bev", "encoder_outputs": enc_rec["contract"]["outputs"]["y_bev"], "preset": preset,
                  "method": "distilled", "teacher": str(tdir), "teacher_sha256": file_sha256(Path(tdir) / "reward.safetensors"),
                  "distill": dataclasses.asdict(cfg), "seed": seed + k, "sequences": [f"{r}:{s}" for r, s in sequences]}  # fmt: skip
-        save_checkpoint(res.model, out / name, extra=extra)
+        save_checkpoint(res.model, out / name, extra=extra, config=get_reward_preset(preset))
         report[f"history_{name}"] = res.history
     if heldout:
         report.update(score_rewards(encoder_dir, {n: out / n for n in teachers}, heldout, out / "heldout_annotations",

@@ -75,6 +75,17 @@ class TestTraining:
         torch.testing.assert_close(predict_reward(loaded, street_demos.features), predict_reward(res.model, street_demos.features))
         assert not loaded.training
 
+    def test_checkpoint_records_the_whole_reward_config(self, street_demos, tmp_path) -> None:
+        import json
+
+        cfg = dataclasses.replace(get_reward_preset("lab", quick=False), irl=dataclasses.replace(FAST, epochs=1))
+        train_reward_model(street_demos, cfg.irl, TINY, generator=torch.Generator().manual_seed(0), out_dir=tmp_path,
+                           config=cfg)  # fmt: skip
+        meta = json.loads((tmp_path / "reward.json").read_text())
+        assert RewardConfig.from_dict(meta["config"]) == cfg and meta["config"]["preset"] == "lab"
+        train_reward_model(street_demos, cfg.irl, TINY, generator=torch.Generator().manual_seed(0), out_dir=tmp_path / "b")
+        assert json.loads((tmp_path / "b" / "reward.json").read_text())["config"] is None  # not given: recorded as such
+
     def test_checkpoint_records_the_kernels(self, street_demos, tmp_path) -> None:
         import json
 
