@@ -125,6 +125,8 @@ def train_runtime_weights(
     method: Literal["irl", "distill"] = "distill",
     teacher: Path | None = None,
     teacher_nocf: Path | None = None,
+    distill_inputs: tuple[str, ...] | None = None,
+    frame_norm: bool | None = None,
     annotations: Path | None = None,
     install: bool = False,
     progress: bool = True,
@@ -156,14 +158,20 @@ def train_runtime_weights(
         teacher: with ``distill``, the reward trained on the ground-truth BEV that ``reward/`` learns from
             (default: the shipped ``reward_gt``).
         teacher_nocf: with ``distill``, the one ``reward_nocf/`` learns from (default: the shipped ``reward_gt_nocf``).
+        distill_inputs: with ``distill``, the ``y_bev`` channel groups the rewards read (``static``, ``dynamic``,
+            ``elevation``, ``semantic``; default: :class:`~creste_lab.reward.config.DistillConfig`'s).
+        frame_norm: with ``distill``, standardise each channel the rewards read per frame over the FOV (default:
+            :class:`~creste_lab.reward.config.DistillConfig`'s).
         annotations: with ``irl``, an annotation store of a person's labels that Phase III trains on.
         install: copy the result (encoder in fp16) into the package's ``weights/lab``.
         progress: progress bars.
     """
+    import dataclasses
     import shutil
 
     from creste_lab.data.coda import CodaDataset
     from creste_lab.data.samples import sample_root
+    from creste_lab.reward.config import DistillConfig
     from creste_lab.runtime.weights import (
         WEIGHTS_ROOT,
         distill_runtime_reward,
@@ -176,6 +184,8 @@ def train_runtime_weights(
     enc = encoder or lab_weights("encoder")
     pairs = [(r, s) for r in (data or [sample_root()]) for s in CodaDataset(r).sequences()]
     held = [(r, s) for r in (heldout or []) for s in CodaDataset(r).sequences()]
+    if (distill_inputs is not None or frame_norm is not None) and method != "distill":
+        raise ValueError("--distill-inputs and --frame-norm go with --method distill")
     if annotations is not None and method != "irl":
         raise ValueError("--annotations goes with --method irl (distillation learns from a teacher reward, not labels)")
     if method == "distill":
@@ -186,7 +196,13 @@ def train_runtime_weights(
             raise ValueError(f"--method distill needs ground truth (sim_gt/) to read the teacher's inputs, and {bare[0]} "
                              f"has none ({len(bare)} of {len(pairs)} sequences); for your own drives use --method irl")
         teachers = {"reward": teacher or lab_weights("reward_gt"), "reward_nocf": teacher_nocf or lab_weights("reward_gt_nocf")}
-        rep = distill_runtime_reward(enc, pairs, out, teachers, every=every, seed=seed, heldout=held, progress=progress)
+        dcfg = DistillConfig()
+        if distill_inputs is not None:
+            dcfg = dataclasses.replace(dcfg, input_groups=tuple(distill_inputs) or None)
+        if frame_norm is not None:
+            dcfg = dataclasses.replace(dcfg, frame_norm=frame_norm)
+        rep = distill_runtime_reward(enc, pairs, out, teachers, every=every, seed=seed, config=dcfg, heldout=held,
+                                     progress=progress)  # fmt: skip
     elif method == "irl":
         rep = train_runtime_reward(enc, pairs, out, every=every, seed=seed, quick=quick, rounds=rounds, heldout=held,
                                    annotations=annotations, progress=progress)  # fmt: skip

@@ -40,6 +40,9 @@ __all__ = [
     "AnnotatorConfig",
     "ActiveConfig",
     "RewardConfig",
+    "DistillConfig",
+    "Y_BEV_GROUPS",
+    "y_bev_channels",
     "get_reward_preset",
 ]
 
@@ -231,6 +234,29 @@ class IrlConfig:
                 raise ValueError(f"IrlConfig.{name} must be >= 0, got {getattr(self, name)}")
 
 
+Y_BEV_GROUPS: tuple[str, ...] = ("static", "dynamic", "elevation", "semantic")
+"""Channel groups of the encoder's ``y_bev`` (an export's contract names every channel; ``elevation_min_m`` and
+``elevation_height_m`` are the ``elevation`` group)."""
+
+
+def y_bev_channels(names: list[str], groups: tuple[str, ...]) -> tuple[int, ...]:
+    """Indices of the ``y_bev`` channels (named as in an encoder export's contract) that belong to ``groups``.
+
+    Example:
+        >>> y_bev_channels(["static", "static", "dynamic", "elevation_min_m", "elevation_height_m", "semantic"],
+        ...                ("semantic", "elevation"))
+        (3, 4, 5)
+
+    Raises:
+        ValueError: a group has no channel in ``names``.
+    """
+    group_of = [n.split("_")[0] for n in names]
+    missing = [g for g in groups if g not in group_of]
+    if missing:
+        raise ValueError(f"y_bev_channels: the encoder's y_bev has no {missing} channels (it has {sorted(set(group_of))})")
+    return tuple(i for i, g in enumerate(group_of) if g in groups)
+
+
 @dataclass(frozen=True)
 class DistillConfig:
     """Reward distillation (:mod:`~creste_lab.reward.distill`): regress a reward on one input onto a teacher reward
@@ -246,8 +272,19 @@ class DistillConfig:
     """Exponential LR decay per epoch."""
     batch_size: int = 8
     """Windows per step."""
+    input_groups: tuple[str, ...] | None = None
+    """The student reads only the input channels of these groups of the encoder's ``y_bev`` (``static``, ``dynamic``,
+    ``elevation``, ``semantic``; the export's contract names each channel); None: every channel."""
+    frame_norm: bool = False
+    """The student standardises each channel it reads per frame over the FOV cells
+    (:class:`~creste_lab.reward.msfcn.InputAdapter`)."""
 
     def __post_init__(self) -> None:
+        if self.input_groups is not None:
+            object.__setattr__(self, "input_groups", tuple(self.input_groups))
+            bad = set(self.input_groups) - set(Y_BEV_GROUPS)
+            if bad or not self.input_groups:
+                raise ValueError(f"DistillConfig.input_groups must be a non-empty subset of {Y_BEV_GROUPS}, got {self.input_groups}")
         if self.epochs < 0 or self.batch_size < 1 or not self.lr > 0 or self.weight_decay < 0 or not 0 < self.lr_gamma <= 1:
             raise ValueError(f"DistillConfig: need epochs >= 0, batch_size >= 1, lr > 0, weight_decay >= 0 and "
                              f"lr_gamma in (0, 1], got {self}")  # fmt: skip

@@ -50,14 +50,18 @@ def standardise_over_fov(reward: Tensor, fov: Tensor) -> Tensor:
 
 
 def distill_reward(student: DemoSet, target: Tensor, msfcn: MsfcnConfig, cfg: DistillConfig = DistillConfig(), *,
-                   generator: torch.Generator, progress: bool = False) -> TrainResult:  # fmt: skip
+                   generator: torch.Generator, channels: tuple[int, ...] | None = None,
+                   progress: bool = False) -> TrainResult:  # fmt: skip
     """Fit a fresh reward network on ``student.features`` to the standardised teacher reward ``target``.
 
     Args:
         student: the windows with the student's inputs (e.g. the encoder's ``y_bev``; float16 or float32).
         target: (N, H, W) the teacher's reward of the same windows, in the same order (standardised here).
         msfcn: the student network's widths.
-        cfg: epochs and optimiser.
+        cfg: epochs and optimiser; ``cfg.frame_norm`` standardises each channel the student reads per frame over the
+            FOV (:class:`~creste_lab.reward.msfcn.InputAdapter`).
+        channels: the input channels the student reads (e.g. :func:`~creste_lab.reward.config.y_bev_channels` of
+            ``cfg.input_groups``); None: all. The network still takes the whole input, so its readers need not know.
         generator: initialisation and shuffling randomness.
         progress: a tqdm bar.
 
@@ -78,7 +82,8 @@ def distill_reward(student: DemoSet, target: Tensor, msfcn: MsfcnConfig, cfg: Di
     y = standardise_over_fov(target.float(), fov)
     with torch.random.fork_rng(devices=[]):  # the initialisation comes from the caller's generator
         torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=generator)))
-        model = MultiScaleFCN(student.features.shape[1], msfcn)
+        model = MultiScaleFCN(student.features.shape[1], msfcn, channels=channels,
+                              frame_norm_mask=fov if cfg.frame_norm else None)  # fmt: skip
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, cfg.lr_gamma)
     history = []

@@ -19,6 +19,11 @@ so the reward's scale is learned rather than re-standardised per batch.
 ``MsfcnConfig(kernels="1x1")`` (default ``"paper"``) makes every convolution 1×1 while keeping the layout: each cell's prepool and skip features then read that cell only, and the trunk still sees the 2×2-pooled
 map (max pool, bilinear ×2), so the receptive field shrinks from ≥ 7×7 to the trunk's ≈ 4×4 footprint.
 
+An optional :class:`InputAdapter` in front (``channels=`` and ``frame_norm_mask=``) makes the network read a subset of
+its input's channels, each standardised per frame over the FOV cells (a departure used by the runtime reward on the
+encoder's ``y_bev``; ``docs/reward.md`` §7). It lives inside the network, so every reader of a checkpoint feeds the same
+full input and gets the same transform.
+
 The paper preset uses the reference widths ``p = (64, 32)``, ``s = (32, 16)``, ``t = (32, 32)``;
 the ``lab`` preset halves them. The reference's "ReLU, then BN, ReLU" order in the trunk is kept.
 The reward has no action dependence.
@@ -33,7 +38,7 @@ from torch import Tensor, nn
 from creste_lab.geometry import BevGrid
 from creste_lab.reward.config import MsfcnConfig
 
-__all__ = ["ConvLayer", "KERNELS", "MultiScaleFCN"]
+__all__ = ["ConvLayer", "KERNELS", "InputAdapter", "MultiScaleFCN"]
 
 KERNELS: dict[str, tuple[int, int]] = {"paper": (5, 3), "1x1": (1, 1)}
 """Kernel sets of :class:`MultiScaleFCN`: (first prepool conv, the other spatial convs); the 1×1 convs stay 1×1."""
@@ -63,6 +68,81 @@ class ConvLayer(nn.Sequential):
         )  # fmt: skip
 
 
+class InputAdapter(nn.Module):
+    """What a reward network reads of its input: some of the channels, each optionally standardised per frame.
+
+    Standardising a channel over the FOV cells of each frame (mean 0, standard deviation 1) removes what a whole frame
+    shares — a lighting or exposure shift that moves every cell's feature alike — and keeps how cells differ within
+    the frame, which is all a plan reads. Cells outside the mask are shifted and scaled by the same frame statistics.
+    A channel whose standard deviation over the mask is at most :attr:`MIN_STD` (constant there) becomes 0 everywhere,
+    so the output is exactly invariant to any per-frame affine change ``a·x + b`` (a > 0) of a channel.
+
+    Example:
+        >>> a = InputAdapter(3, channels=(0, 2), frame_norm_mask=torch.ones(2, 2, dtype=torch.bool))
+        >>> x = torch.arange(12.0).reshape(1, 3, 2, 2)
+        >>> torch.allclose(a(x), a(3 * x + 1))   # a per-frame affine change of a channel changes nothing
+        True
+        >>> a(x).shape
+        torch.Size([1, 2, 2, 2])
+    """
+
+    MIN_STD: float = 1e-3
+    """Standard deviation over the mask at or below which a channel counts as constant in the frame."""
+    index: Tensor
+    """(K,) long: the input channels read, in order (a buffer, saved with the weights)."""
+    mask: Tensor
+    """(H, W) bool cells of the per-frame statistics, or an empty (0, 0) tensor for none (a buffer)."""
+
+    def __init__(self, in_channels: int, channels: tuple[int, ...] | None = None, frame_norm_mask: Tensor | None = None) -> None:
+        """Build the adapter.
+
+        Args:
+            in_channels: channels of the full input.
+            channels: the input channels read, in order (None: all).
+            frame_norm_mask: (H, W) bool cells whose per-frame statistics standardise each channel (None: no
+                standardisation).
+        """
+        super().__init__()
+        idx = tuple(range(in_channels)) if channels is None else tuple(int(c) for c in channels)
+        if not idx or min(idx) < 0 or max(idx) >= in_channels or len(set(idx)) != len(idx):
+            raise ValueError(f"InputAdapter: channels must be distinct indices in [0, {in_channels}), got {channels}")
+        if frame_norm_mask is not None and (frame_norm_mask.ndim != 2 or frame_norm_mask.dtype != torch.bool
+                                            or not bool(frame_norm_mask.any())):  # fmt: skip
+            raise ValueError("InputAdapter: frame_norm_mask must be a non-empty (H, W) bool mask")
+        self.in_channels = in_channels
+        self.reads_all = idx == tuple(range(in_channels))
+        self.register_buffer("index", torch.tensor(idx, dtype=torch.long))
+        self.register_buffer("mask", frame_norm_mask.clone() if frame_norm_mask is not None else torch.zeros(0, 0, dtype=torch.bool))
+
+    def record(self) -> dict:
+        """What a checkpoint records to rebuild the adapter (the mask itself is a buffer of the state dict)."""
+        return {"channels": self.index.tolist(), "frame_norm_shape": list(self.mask.shape) if self.frame_norm else None}
+
+    @property
+    def out_channels(self) -> int:
+        """Channels the network behind reads."""
+        return int(self.index.numel())
+
+    @property
+    def frame_norm(self) -> bool:
+        """Whether channels are standardised per frame."""
+        return self.mask.numel() > 0
+
+    def forward(self, x: Tensor) -> Tensor:
+        """(B, in_channels, H, W) → (B, out_channels, H, W)."""
+        if not self.reads_all:
+            x = x.index_select(1, self.index)
+        if not self.frame_norm:
+            return x
+        if tuple(x.shape[-2:]) != tuple(self.mask.shape):
+            raise ValueError(f"InputAdapter: input cells {tuple(x.shape[-2:])} do not match the mask {tuple(self.mask.shape)}")
+        v = x[:, :, self.mask].float()
+        mu, sd = v.mean(-1)[..., None, None], v.std(-1)[..., None, None]
+        flat = sd <= self.MIN_STD  # a channel constant over the frame's mask says nothing there: 0 everywhere
+        z = torch.where(flat, 0.0, (x.float() - mu) / torch.where(flat, 1.0, sd))
+        return z.to(x.dtype)
+
+
 class MultiScaleFCN(nn.Module):
     """r_φ: structured BEV (B, C, H, W) → per-cell reward (B, H, W); H and W must be even.
 
@@ -79,12 +159,15 @@ class MultiScaleFCN(nn.Module):
     grid: BevGrid | None
     """The reward grid the network was trained on (set by training and ``load_checkpoint``)."""
 
-    def __init__(self, in_channels: int, config: MsfcnConfig | None = None) -> None:
+    def __init__(self, in_channels: int, config: MsfcnConfig | None = None, *, channels: tuple[int, ...] | None = None,
+                 frame_norm_mask: Tensor | None = None) -> None:  # fmt: skip
         """Build the network.
 
         Args:
             in_channels: C, channels of the structured BEV input.
             config: widths, output head, norm and kernels (:data:`KERNELS`); None uses the paper's table.
+            channels: read only these input channels (an :class:`InputAdapter`; None: all).
+            frame_norm_mask: (H, W) bool cells over which each read channel is standardised per frame (None: none).
         """
         super().__init__()
         if in_channels < 1:
@@ -93,12 +176,14 @@ class MultiScaleFCN(nn.Module):
         k5, k3 = KERNELS[cfg.kernels]
         self.in_channels = in_channels
         self.config = cfg
+        self.adapter: InputAdapter | None = None if channels is None and frame_norm_mask is None else InputAdapter(in_channels, channels, frame_norm_mask)
+        c_read = in_channels if self.adapter is None else self.adapter.out_channels
         p0, p1 = cfg.prepool
         s0, s1 = cfg.skip
         t0, t1 = cfg.trunk
         n = cfg.norm
         bias = n == "none"
-        self.prepool = nn.Sequential(ConvLayer(in_channels, p0, k5, n), ConvLayer(p0, p1, k3, n))
+        self.prepool = nn.Sequential(ConvLayer(c_read, p0, k5, n), ConvLayer(p0, p1, k3, n))
         self.skip = nn.Sequential(ConvLayer(p1, s0, k3, n), ConvLayer(s0, s1, 1, n))
         self.trunk = nn.Sequential(
             nn.MaxPool2d(2),
@@ -123,7 +208,7 @@ class MultiScaleFCN(nn.Module):
 
     def features(self, x: Tensor) -> Tensor:
         """The 48-channel (t1 + s1) multi-scale feature map before the output head, (B, t1+s1, H, W)."""
-        h = self.prepool(x)
+        h = self.prepool(x if self.adapter is None else self.adapter(x))
         t = F.interpolate(self.trunk(h), size=h.shape[-2:], mode="bilinear", align_corners=False)
         return torch.cat([t, self.skip(h)], dim=1)
 

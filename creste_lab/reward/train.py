@@ -302,7 +302,8 @@ def save_checkpoint(model: MultiScaleFCN, out_dir: Path, *, extra: dict | None =
     meta = {"format": CHECKPOINT_FORMAT, "in_channels": model.in_channels, "msfcn": model.config.__dict__,
             "cost_calibration": getattr(model, "cost_calibration", None), "extra": extra or {},
             "grid": None if grid is None else dataclasses.asdict(grid),
-            "config": None if config is None else config.to_dict()}  # fmt: skip
+            "config": None if config is None else config.to_dict(),
+            "input": None if model.adapter is None else model.adapter.record()}  # fmt: skip
     return atomic_save_json(out_dir / "reward.json", json.loads(json.dumps(meta, default=_jsonable)))
 
 
@@ -333,7 +334,12 @@ def load_checkpoint(out_dir: Path) -> MultiScaleFCN:
     fields.setdefault("norm", "batch")  # checkpoints written before the option existed are BatchNorm networks
     kwargs: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()}  # as JSON read
     cfg = MsfcnConfig(**kwargs)
-    model = MultiScaleFCN(int(meta["in_channels"]), cfg)
+    # An input adapter (None: the network reads its whole input as it is); its mask's values come with the weights.
+    adapter = meta.get("input")
+    shape = None if not adapter else adapter["frame_norm_shape"]
+    mask = None if shape is None else torch.ones(*shape, dtype=torch.bool)
+    channels = None if not adapter else tuple(adapter["channels"])
+    model = MultiScaleFCN(int(meta["in_channels"]), cfg, channels=channels, frame_norm_mask=mask)
     model.load_state_dict(st_load((out_dir / "reward.safetensors").read_bytes()))
     cal = meta.get("cost_calibration")
     model.cost_calibration = None if cal is None else (float(cal[0]), float(cal[1]))

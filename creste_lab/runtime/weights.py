@@ -31,6 +31,7 @@ import logging
 import shutil
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -39,6 +40,10 @@ from safetensors.torch import save
 from creste_lab.data.atomic import atomic_save_json, atomic_write_bytes, file_sha256
 from creste_lab.encoder.export import load_safetensors
 from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
+
+if TYPE_CHECKING:  # for annotations only; the functions import them where they use them
+    from creste_lab.data.groundtruth import WorldCrop
+    from creste_lab.reward.demos import DemoSet
 
 __all__ = ["WEIGHTS_ROOT", "lab_weights", "lab_weight_hashes", "update_lab_hashes", "pack_export", "encoder_window_features",
            "train_runtime_reward", "distill_runtime_reward", "score_rewards"]
@@ -249,7 +254,7 @@ def distill_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[st
     Returns:
         The report (also written to ``report.json``).
     """
-    from creste_lab.reward.config import DistillConfig, get_reward_preset
+    from creste_lab.reward.config import DistillConfig, get_reward_preset, y_bev_channels
     from creste_lab.reward.distill import distill_reward
     from creste_lab.reward.train import load_checkpoint, predict_reward, save_checkpoint
 
@@ -260,10 +265,12 @@ def distill_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[st
     teacher_in = _ground_truth_twin(student, worlds)
     log.info("distilling %s into %d encoder windows (%d channels)", list(teachers), len(student), student.features.shape[1])
     enc_rec = json.loads((Path(encoder_dir) / "contract.json").read_text())
+    names = enc_rec["contract"]["outputs"]["y_bev"]
+    channels = None if cfg.input_groups is None else y_bev_channels(names, cfg.input_groups)
     report: dict = {"windows": len(student), "method": "distilled", "config": dataclasses.asdict(cfg)}
     for k, (name, tdir) in enumerate(teachers.items()):
         target = predict_reward(load_checkpoint(Path(tdir)), teacher_in.features)
-        res = distill_reward(student, target, get_reward_preset(preset).msfcn, cfg,
+        res = distill_reward(student, target, get_reward_preset(preset).msfcn, cfg, channels=channels,
                              generator=torch.Generator().manual_seed(seed + k), progress=progress)  # fmt: skip
         extra = {"input": "encoder y_bev", "encoder_outputs": enc_rec["contract"]["outputs"]["y_bev"], "preset": preset,
                  "method": "distilled", "teacher": str(tdir), "teacher_sha256": file_sha256(Path(tdir) / "reward.safetensors"),
@@ -277,7 +284,8 @@ def distill_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[st
     return report
 
 
-def _encoder_demos(pipe, pairs, preset: str, every: int, *, store=None, require_ground_truth: str | None = None):
+def _encoder_demos(pipe, pairs, preset: str, every: int, *, store=None,
+                   require_ground_truth: str | None = None) -> tuple[DemoSet, dict[str, WorldCrop]]:  # fmt: skip
     """Windows of ``(root, sequence)`` pairs with encoder features, and ``{window.area: world crop}`` of the pairs
     that have ground truth (each window's ``area`` becomes ``"{root name}:{sequence}"``).
 
@@ -288,7 +296,7 @@ def _encoder_demos(pipe, pairs, preset: str, every: int, *, store=None, require_
     from creste_lab.data.groundtruth import has_ground_truth, load_ground_truth
     from creste_lab.reward.demos import concat_demo_sets, sequence_demo_set
 
-    worlds: dict[str, object] = {}
+    worlds: dict[str, WorldCrop] = {}
     sets = []
     labelled = set() if store is None else set(store.keys())
     for root, seq in pairs:
@@ -307,7 +315,7 @@ def _encoder_demos(pipe, pairs, preset: str, every: int, *, store=None, require_
     return concat_demo_sets(sets), worlds
 
 
-def _ground_truth_twin(demos, worlds: dict[str, object]):
+def _ground_truth_twin(demos, worlds: dict[str, WorldCrop]):
     """The same windows with their world crop's ground-truth structured BEV as features (a teacher's input)."""
     from creste_lab.reward.bev_inputs import world_bev_features
 

@@ -62,3 +62,38 @@ def test_student_on_other_inputs_learns_the_teachers_order(street_demos):
     bad[0][torch.from_numpy(fov)] = float("-inf")
     with pytest.raises(ValueError, match="not finite"):
         distill_reward(student, bad, TINY, generator=torch.Generator())
+
+
+def test_frame_norm_student_ignores_a_per_frame_shift_that_breaks_a_plain_one(street_demos):
+    """A held-out "lighting" change — every channel of a frame scaled and shifted alike — leaves a student with
+    per-frame standardisation exactly where it was, and costs a plain student its order."""
+    d = street_demos
+    fov = d.spec.fov_mask()
+    cost = d.cost.clone()
+    cost[~torch.isfinite(cost)] = 20.0
+    cfg = DistillConfig(epochs=60, lr=1e-2, batch_size=3, lr_gamma=0.97)
+    plain = distill_reward(d, -cost, TINY, cfg, generator=torch.Generator().manual_seed(0)).model
+    normed = distill_reward(d, -cost, TINY, dataclasses.replace(cfg, frame_norm=True), generator=torch.Generator().manual_seed(0)).model
+    g = torch.Generator().manual_seed(1)
+    scale = 0.3 + 2.0 * torch.rand(len(d), d.features.shape[1], 1, 1, generator=g)
+    shifted = d.features.float() * scale + 3.0 * torch.randn(len(d), d.features.shape[1], 1, 1, generator=g)
+    r_same, r_shift = predict_reward(normed, d.features.float()), predict_reward(normed, shifted)
+    torch.testing.assert_close(r_shift, r_same, atol=1e-4, rtol=1e-4)
+    before, after = (_order_agreement(-predict_reward(plain, x), cost, fov) for x in (d.features.float(), shifted))
+    normed_order = _order_agreement(-r_same, cost, fov)
+    assert normed_order > 0.95 and after < before - 0.2  # measured: 1.00 for both on the frames as they are; plain 0.36 shifted
+
+
+def test_student_reads_only_its_channels(street_demos):
+    d = street_demos
+    cost = d.cost.clone()
+    cost[~torch.isfinite(cost)] = 20.0
+    C = d.features.shape[1]
+    noise = torch.randn(len(d), 3, *d.features.shape[2:], generator=torch.Generator().manual_seed(2))
+    student = dataclasses.replace(d, features=torch.cat([noise, d.features.float()], 1))  # 3 noise channels first
+    keep = tuple(range(3, 3 + C))
+    res = distill_reward(student, -cost, TINY, DistillConfig(epochs=2), channels=keep, generator=torch.Generator().manual_seed(0))
+    assert res.model.in_channels == C + 3 and res.model.prepool[0][0].in_channels == C
+    other = student.features.clone()
+    other[:, :3] = 100.0  # the channels it does not read
+    torch.testing.assert_close(predict_reward(res.model, other), predict_reward(res.model, student.features))
