@@ -252,7 +252,8 @@ def _with_output_cleanup(func: Callable[..., Any], cmd: Command) -> Callable[...
     tyro reads the signature and docstring through ``functools.wraps``, so ``--help`` is unchanged.
     Under ``torchrun`` only rank 0 cleans up: the other ranks write nothing and own no folder.
     """
-    if cmd.output is None or os.environ.get("RANK", "0") != "0":
+    output = cmd.output  # a local, so that the check below narrows it inside ``run`` too
+    if output is None or os.environ.get("RANK", "0") != "0":
         return func
 
     @functools.wraps(func)
@@ -261,7 +262,7 @@ def _with_output_cleanup(func: Callable[..., Any], cmd: Command) -> Callable[...
 
         bound = inspect.signature(func).bind(*args, **kwargs)
         bound.apply_defaults()
-        out = bound.arguments.get(cmd.output)
+        out = bound.arguments.get(output)
         with nullcontext() if out is None else created_dir_cleanup(out, keep_if_any=cmd.keep_if_any):
             return func(*args, **kwargs)
 

@@ -24,10 +24,14 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from creste_lab.polyline import polyline_length_m
+
+if TYPE_CHECKING:  # for annotations only; each stage imports what it runs
+    from creste_lab.planning.navigator import CostSource
 
 __all__ = ["DemoResult", "mission_reading", "run_demo"]
 
@@ -307,9 +311,11 @@ def _mission_stage(root: Path, seq: str, pipe, out: Path, length_m: float, figs:
     grid = pipe.spec.grid
     # Both methods avoid the obstacles one shared LiDAR check detects (the closed-loop benchmark's rule):
     # they differ only in the cost the arcs are scored on, geometric clearance against the learned reward.
-    sources = {"geometric": LidarGeometryCost(drive.world, grid, agents),
-               "creste (sensors in the loop)": SensorLoopCost(pipe, drive.world, drive.agents, period_ticks=5,
-                                                               obstacles=LidarGeometryCost(drive.world, grid, agents))}  # fmt: skip
+    sources: dict[str, CostSource] = {
+        "geometric": LidarGeometryCost(drive.world, grid, agents),
+        "creste (sensors in the loop)": SensorLoopCost(pipe, drive.world, drive.agents, period_ticks=5,
+                                                        obstacles=LidarGeometryCost(drive.world, grid, agents)),
+    }  # fmt: skip
     fig, axes = plt.subplots(1, 2, figsize=(14, 7))
     for ax, (name, src) in zip(axes, sources.items()):
         t0 = time.perf_counter()
@@ -325,6 +331,17 @@ def _mission_stage(root: Path, seq: str, pipe, out: Path, length_m: float, figs:
             summary["mission.creste.render_ms_median"] = float(np.median([r["render"] for r in src.latency_ms]))
     summary["mission.route_m"] = mission.length_m
     figs["mission"] = _save(fig, out / "mission.png")
+
+
+def _loaded(encoder_dir: Path | None, stage: str) -> Path:
+    """The shipped encoder folder that :func:`run_demo` looked up for its model stages.
+
+    Raises:
+        ValueError: it was not looked up (``stage`` is not one of the stages that need it).
+    """
+    if encoder_dir is None:
+        raise ValueError(f"run_demo: stage {stage!r} needs the shipped encoder weights, which were not looked up")
+    return encoder_dir
 
 
 def mission_reading(summary: dict) -> str | None:
@@ -404,17 +421,19 @@ def run_demo(out_dir: str | Path = "creste_lab_outputs/demo", *, data_root: str 
         elif st == "encoder":
             if lab_dir is None:
                 raise ValueError("run_demo: the encoder stage needs the labels stage")
-            _encoder_stage(root, seq, lab_dir, enc_dir, out, figs, summary)
+            _encoder_stage(root, seq, lab_dir, _loaded(enc_dir, st), out, figs, summary)
         elif st == "reward":
-            _reward_stage(root, seq, enc_dir, rew, out, quick, figs, summary)
+            _reward_stage(root, seq, _loaded(enc_dir, st), rew, out, quick, figs, summary)
         elif st == "runtime":
-            _runtime_stage(root, seq, enc_dir, rew["shipped (CF)"], out, 12 if quick else len(frames), figs, summary, files)
+            _runtime_stage(root, seq, _loaded(enc_dir, st), rew["shipped (CF)"], out, 12 if quick else len(frames), figs,
+                           summary, files)  # fmt: skip
         elif st == "mission":
             from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
 
             # fp32, not the runtime stage's "auto": which precision wins the start-up timing depends on the CPU and on
             # its load, and the mission's outcome must not (bf16 and fp32 cost maps differ in the last bits)
-            mission_pipe = CrestePipeline.from_exports(enc_dir, rew["shipped (CF)"], RuntimeConfig(precision="fp32"))
+            mission_pipe = CrestePipeline.from_exports(_loaded(enc_dir, st), rew["shipped (CF)"],
+                                                       RuntimeConfig(precision="fp32"))  # fmt: skip
             _mission_stage(root, seq, mission_pipe, out, 12.0 if quick else 60.0, figs, summary)
         else:
             raise ValueError(f"run_demo: unknown stage {st!r}")

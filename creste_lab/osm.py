@@ -110,15 +110,17 @@ def bundled_osm_path(name: str = "Helsinki.osm.pbf") -> Path:
 @lru_cache(maxsize=4)
 def _read_cached(path: str, mtime: float) -> OsmExtract:
     import osmium
+    from osmium.osm import Node, Relation, Way
 
     nodes: list[OsmNode] = []
     ways: list[OsmWay] = []
     relations: list[OsmRelation] = []
     for obj in osmium.FileProcessor(path).with_locations():
-        if obj.is_node():
+        # isinstance (what is_node()/is_way()/is_relation() test) narrows the entity union for the checker
+        if isinstance(obj, Node):
             if len(obj.tags) and obj.location.valid():
                 nodes.append(OsmNode(obj.id, obj.location.lon, obj.location.lat, dict(obj.tags)))
-        elif obj.is_way():
+        elif isinstance(obj, Way):
             ids, coords = [], []
             for n in obj.nodes:
                 if n.location.valid():
@@ -126,7 +128,7 @@ def _read_cached(path: str, mtime: float) -> OsmExtract:
                     coords.append((n.location.lon, n.location.lat))
             if len(ids) >= 2:
                 ways.append(OsmWay(obj.id, np.asarray(ids, np.int64), np.asarray(coords, np.float64), dict(obj.tags)))
-        elif obj.is_relation() and len(obj.tags):
+        elif isinstance(obj, Relation) and len(obj.tags):
             members = tuple((m.type, int(m.ref), m.role) for m in obj.members)
             relations.append(OsmRelation(obj.id, members, dict(obj.tags)))
     if not ways:

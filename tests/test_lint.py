@@ -1,6 +1,6 @@
 """The code passes the project's lint rules (``[tool.ruff.lint]`` in ``pyproject.toml``: pyflakes, pycodestyle's errors,
-import order, pyupgrade, Google-style docstrings on the package) and its type check (``[tool.mypy]``: the modules
-listed there)."""
+import order, pyupgrade, Google-style docstrings on the package) and its type check (``[tool.mypy]``: the whole
+package)."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ def test_ruff_finds_nothing():
 
 
 @pytest.mark.slow
-def test_mypy_finds_nothing_in_the_typed_modules():
+def test_mypy_finds_nothing_in_the_package():
     out = subprocess.run([sys.executable, "-m", "mypy", "--no-incremental", "--config-file", "pyproject.toml"], cwd=ROOT,
                          capture_output=True, text=True, timeout=600)  # fmt: skip
     assert "No module named mypy" not in out.stderr, "mypy is a dev dependency: pip install -e '.[dev]'"

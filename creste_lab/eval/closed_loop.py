@@ -14,12 +14,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from creste_lab.planning.navigator import CostMap
+from creste_lab.planning.navigator import CostMap, CostSource
 from creste_lab.runtime.pipeline import CrestePipeline
 from creste_lab.types import SensorFrame
+
+if TYPE_CHECKING:  # for annotations only; the simulator is imported where it is used
+    from creste_lab.sim.agents import AgentSet
+    from creste_lab.sim.scene import World
 
 __all__ = ["SensorLoopCost", "warp_cost_map"]
 
@@ -59,9 +64,9 @@ class SensorLoopCost:
 
     pipeline: CrestePipeline
     """The deployed chain (its preset's sensors are rendered)."""
-    world: object
+    world: World
     """The :class:`~creste_lab.sim.scene.World` the robot drives in."""
-    agents: object | None = None
+    agents: AgentSet | None = None
     """The :class:`~creste_lab.sim.agents.AgentSet` (rendered and seen by the LiDAR), or ``None``."""
     period_ticks: int = 5
     """Perceive every this many calls."""
@@ -69,7 +74,7 @@ class SensorLoopCost:
     """Sensor-noise seed of the renders."""
     reperceive_jump_m: float = 2.0
     """Perceive at once when the robot moved farther than this since the last perception (an operator reset)."""
-    obstacles: object | None = None
+    obstacles: CostSource | None = None
     """A :class:`~creste_lab.planning.navigator.CostSource` whose lethal mask replaces the pipeline's own
     LiDAR obstacle check (its cost is ignored), called every tick: e.g. the closed-loop benchmark's shared
     :class:`~creste_lab.eval.sensor_geometry.LidarGeometryCost`, so that CREStE and geometric-only avoid

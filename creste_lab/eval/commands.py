@@ -200,7 +200,7 @@ def make_cost_source(
     grid: BevGrid,
     agents: AgentObstacles,
     *,
-    reward_model: RewardModel | None = None,
+    reward_model: RewardModel | SensorChain | None = None,
     sensor: SensorGeometryConfig = SensorGeometryConfig(),
     window_m: float | None = PLANNING_WINDOW_M,
 ) -> CostSource:
@@ -225,6 +225,8 @@ def make_cost_source(
     if method in LEARNED_METHODS:
         if reward_model is None:
             raise ValueError(f"make_cost_source: method {method!r} needs a reward model")
+        if isinstance(reward_model, SensorChain):
+            raise ValueError(f"make_cost_source: method {method!r} needs a RewardModel, got a SensorChain")
         make = getattr(reward_model, "make_features", None)  # optional: the model names its perception
         feats = make(world, agents) if callable(make) else TerrainBevFeatures(world, agents)
         return LearnedCost(reward_model, feats, grid, obstacles=LidarGeometryCost(world, grid, agents, sensor))
@@ -278,7 +280,7 @@ _STATE: dict = {"setup": None, "models": {}, "env": {}, "osm": None}
 """Per-process state: the shared setup, the reward models, cached worlds, missions and agents."""
 
 
-def _init_worker(setup: _Setup, models: Mapping[str, RewardModel]) -> None:
+def _init_worker(setup: _Setup, models: Mapping[str, RewardModel | SensorChain]) -> None:
     """Process initialiser: one thread, the shared setup and models, an empty cache."""
     os.environ["OMP_NUM_THREADS"] = "1"
     try:
@@ -382,7 +384,7 @@ class _Executor:
     Every job is a pure function of its arguments, so both give the same results in the same order.
     """
 
-    def __init__(self, workers: int, setup: _Setup, models: Mapping[str, RewardModel]) -> None:
+    def __init__(self, workers: int, setup: _Setup, models: Mapping[str, RewardModel | SensorChain]) -> None:
         self.workers = workers
         self.setup, self.models = setup, dict(models)
         self._pool: ProcessPoolExecutor | None = None
@@ -626,13 +628,14 @@ def run_comparison(
     n_boot: int = 2000,
     sensor: SensorGeometryConfig | None = None,
     mission_config: MissionConfig | None = None,
-    reward_models: Mapping[str, RewardModel] | None = None,
+    reward_models: Mapping[str, RewardModel | SensorChain] | None = None,
     figures: bool = True,
     replays: bool = True,
 ) -> EvaluationResult:
     """:func:`evaluate` with the reward models given directly (``{"creste": model, "creste_nocf": model}``).
 
-    Methods ``creste`` / ``creste_nocf`` missing from ``reward_models`` are reported as "n/a". With
+    ``creste_sensors`` takes a :class:`SensorChain` (``{"creste_sensors": chain}``). Methods ``creste`` /
+    ``creste_nocf`` missing from ``reward_models`` are reported as "n/a". With
     ``mission_config`` given, ``goal_weight`` and ``preemptive_operator`` are not applied to it.
     """
     _check_arguments(methods, {"seeds": seeds, "missions_per_area": missions_per_area,
@@ -705,7 +708,7 @@ class _Plan:
     long_mission_seeds: int
     fast: bool
     setup: _Setup
-    models: dict[str, RewardModel]
+    models: dict[str, RewardModel | SensorChain]
     scopes: list[tuple[_Scope, int]]
     runs: list[_Run]
 
@@ -728,7 +731,7 @@ def _plan_comparison(
     preemptive_operator: bool,
     sensor: SensorGeometryConfig | None,
     mission_config: MissionConfig | None,
-    reward_models: Mapping[str, RewardModel] | None,
+    reward_models: Mapping[str, RewardModel | SensorChain] | None,
 ) -> _Plan:
     """The :class:`_Plan` of :func:`run_comparison`'s arguments (fast mode shrinks the counts and lengths)."""
     specs = [get_area(a) for a in areas]
@@ -740,9 +743,12 @@ def _plan_comparison(
     if mission_config is None:
         mission_config = _default_mission_config(goal_weight, preemptive_operator)
     setup = _Setup(seed, world_resolution_m, preset, mission_config, sensor or SensorGeometryConfig(preset=preset))
-    models: dict[str, RewardModel | None] = {"creste": None, "creste_nocf": None, **(reward_models or {})}
+    models: dict[str, RewardModel | SensorChain | None] = {
+        "creste": None, "creste_nocf": None, **(reward_models or {})
+    }  # fmt: skip
     run_methods = [m for m in methods if not (m in LEARNED_METHODS + SENSOR_METHODS and models.get(m) is None)]
-    scopes = [(_Scope(a.name, a, missions_per_area, tuple(mission_length_m)), seeds) for a in specs]
+    lo_m, hi_m = mission_length_m
+    scopes = [(_Scope(a.name, a, missions_per_area, (lo_m, hi_m)), seeds) for a in specs]
     if long_mission:
         area = replace(LONG_MISSION_AREA, size_m=LONG_MISSION_AREA.size_m if not fast else 400.0)
         scopes.append((_Scope("long_mission", area, 1, (long_min, long_min * 1.4)), long_mission_seeds))
@@ -878,6 +884,8 @@ class _TableOne:
             self.rows.append(_row(scope, split, method, None, None, route_m, missions))
             self.numeric.append({"split": split, "area": scope, "method": method, "metrics": None})
             return
+        if runs is None:
+            raise ValueError(f"Table I: {scope}/{method} has per-mission metrics but no per-run metrics")
         agg = aggregate(runs)
         ci = bootstrap_intervals(unit, strata=strata, n_boot=self.n_boot, seed=self.seed) if len(unit) > 1 else {}
         self.pooled.setdefault(key, {})[method] = agg
@@ -950,8 +958,7 @@ def _table3(plan: _Plan, metrics: _ScopeMetrics, pooled: dict[str, dict[str, Mis
     num3 = []
     for method in plan.methods:
         have = method in plan.run_methods
-        rs = metrics.per_run["long_mission"][method] if have else None
-        agg = aggregate(rs) if have else None
+        agg = aggregate(metrics.per_run["long_mission"][method]) if have else None
         if agg is not None:
             pooled.setdefault("long_mission", {})[method] = agg
         rows3.append(_row("long_mission", _SPLIT_NAME[sc.area.split], method, agg, None,

@@ -358,8 +358,8 @@ class RouteProgress:
         self, xy: np.ndarray, around_m: float, back_m: float = 10.0, ahead_m: float = 20.0
     ) -> tuple[float, float]:
         """(station, distance) of the nearest route sample to ``xy`` within ``[around − back, around + ahead]``."""
-        lo = np.searchsorted(self.stations, around_m - back_m)
-        hi = np.searchsorted(self.stations, around_m + ahead_m, side="right")
+        lo = int(np.searchsorted(self.stations, around_m - back_m))
+        hi = int(np.searchsorted(self.stations, around_m + ahead_m, side="right"))
         lo, hi = min(lo, len(self.stations) - 1), max(hi, lo + 1)
         d = np.hypot(*(self.points[lo:hi] - np.asarray(xy, np.float64)).T)
         k = int(np.argmin(d))
@@ -961,11 +961,12 @@ def make_missions(
                       & (pts[:, 1] > y0 + margin_m) & (pts[:, 1] < y1 - margin_m)):  # fmt: skip
             continue
         route = r.xy_m
-        if surf is not None:
-            route = snap_route_to_paving(world, route, snap_radius_m=snap_radius_m, _surfaces=surf)
-            if route is None:
+        if surf is not None and snap_radius_m is not None:  # both set or both None (above)
+            snapped = snap_route_to_paving(world, route, snap_radius_m=snap_radius_m, _surfaces=surf)
+            if snapped is None:
                 log.debug("make_missions: route %d -> %d cannot be snapped onto paving; drawing again", s, g)
                 continue
+            route = snapped
         out.append(mission_from_route(f"{world.name}_{len(out)}", route))
     if len(out) < count:
         raise ValueError(f"make_missions: found {len(out)} of {count} missions in {length_m} m on world {world.name!r}")

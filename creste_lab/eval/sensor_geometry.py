@@ -46,7 +46,9 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy import ndimage
@@ -57,6 +59,9 @@ from creste_lab.planning.navigator import CostMap
 from creste_lab.sim.agents import AgentSet
 from creste_lab.sim.cost import OBSTACLE_HEIGHT_M
 from creste_lab.sim.scene import AgentBox, World
+
+if TYPE_CHECKING:  # for annotations only; the module imports it where it is used, as before
+    from creste_lab.eval.costs import AgentObstacles
 
 __all__ = [
     "ElevationMap",
@@ -216,7 +221,7 @@ def ground_step_obstacles(
 def lidar_world_points(
     world: World,
     pose_xyyaw: np.ndarray,
-    boxes: list[AgentBox] = (),
+    boxes: Sequence[AgentBox] = (),
     *,
     config: SensorGeometryConfig = _DEFAULT,
     sweep_index: int = 0,
@@ -375,7 +380,7 @@ class LidarGeometryCost:
     """The world the LiDAR is rendered in."""
     grid: BevGrid
     """Ego grid of the returned maps."""
-    agents: AgentSet | object | None = None
+    agents: AgentSet | AgentObstacles | None = None
     """Moving agents (an :class:`~creste_lab.eval.costs.AgentObstacles` or an ``AgentSet``), or ``None``."""
     config: SensorGeometryConfig = field(default_factory=SensorGeometryConfig)
     """Module parameters."""

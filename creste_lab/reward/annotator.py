@@ -33,7 +33,7 @@ from creste_lab.reward.annotations import BAD, GOOD, Annotation
 from creste_lab.reward.config import AnnotatorConfig
 from creste_lab.reward.counterfactuals import CandidateSet
 from creste_lab.reward.demos import DemoWindow, ego_to_world
-from creste_lab.reward.evaluate import CLASS_GROUPS
+from creste_lab.reward.evaluate import CLASS_GROUPS, CostRasters
 
 __all__ = ["Decision", "Annotator", "SimulatedAnnotator", "WorldAnnotator"]
 
@@ -59,7 +59,7 @@ class Decision:
 class SimulatedAnnotator:
     """Labels paths in the world frame against the hidden cost of one world (or world crop)."""
 
-    def __init__(self, world, config: AnnotatorConfig | None = None) -> None:
+    def __init__(self, world: CostRasters, config: AnnotatorConfig | None = None) -> None:
         """Args:
         world: ground-truth rasters, the world or a ``WorldCrop`` (``grid``, ``terrain``, ``cost``, ``sample``).
         config: thresholds.
@@ -154,7 +154,7 @@ class WorldAnnotator:
 
     name = "simulated"
 
-    def __init__(self, world_of: Callable[[str], object], config: AnnotatorConfig | None = None) -> None:
+    def __init__(self, world_of: Callable[[str], CostRasters], config: AnnotatorConfig | None = None) -> None:
         """Args:
         world_of: area name → ground-truth rasters (``grid``, ``terrain``, ``cost``, ``sample``).
         config: thresholds.

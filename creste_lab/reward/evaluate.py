@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
-from typing import Protocol, cast
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -42,6 +42,7 @@ from creste_lab.reward.mdp import greedy_path
 __all__ = [
     "RewardReport",
     "RankingReport",
+    "CostRasters",
     "CLASS_GROUPS",
     "planned_paths",
     "path_score",
@@ -179,8 +180,8 @@ def _mean(integral: float, length: float) -> float:
     return integral / length if length > 0 else 0.0
 
 
-class _CostRasters(RasterLayers, Protocol):
-    """What ``world_of`` gives: ground-truth rasters with the hidden cost (the embedded world, a ``WorldCrop``)."""
+class CostRasters(RasterLayers, Protocol):
+    """Ground-truth rasters with the hidden cost: what ``world_of`` gives (the embedded world, a ``WorldCrop``)."""
 
     @property
     def cost(self) -> np.ndarray:
@@ -188,7 +189,7 @@ class _CostRasters(RasterLayers, Protocol):
         ...
 
 
-def _true_cost_per_m(world: _CostRasters, pose_xyyaw: np.ndarray, xy_ego: np.ndarray) -> float:
+def _true_cost_per_m(world: CostRasters, pose_xyyaw: np.ndarray, xy_ego: np.ndarray) -> float:
     xy = ego_to_world(pose_xyyaw, xy_ego)
     length = polyline_length_m(xy)
     return _mean(path_cost(world.grid, world.cost, xy), length)
@@ -315,7 +316,7 @@ class RankingReport:
 def cost_ranking(
     reward: Tensor | np.ndarray,
     demos: DemoSet,
-    world_of: Callable[[str], object],
+    world_of: Callable[[str], RasterLayers],
     *,
     level_step: float = 0.25,
     pooled_cells: int = 200_000,
@@ -388,7 +389,7 @@ RANGE_BINS_M: tuple[float, ...] = (0.0, 3.0, 6.0, 9.0, 12.0, 20.0)
 """Edges of the range bins of :func:`cost_by_range`, metres from the robot."""
 
 
-def cost_by_range(reward: Tensor | np.ndarray, demos: DemoSet, world_of: Callable[[str], object], *,
+def cost_by_range(reward: Tensor | np.ndarray, demos: DemoSet, world_of: Callable[[str], RasterLayers], *,
                   bins_m: Sequence[float] = RANGE_BINS_M) -> dict[str, dict[str, float]]:  # fmt: skip
     """Mean learned cost by distance from the robot and class group: does a reward price terrain or range?
 
@@ -439,7 +440,7 @@ def evaluate_reward(
     reward: Tensor,
     demos: DemoSet,
     cfg: IrlConfig,
-    world_of: Callable[[str], object],
+    world_of: Callable[[str], CostRasters],
     *,
     annotations: Sequence[Annotation | None] | None = None,
     match_m: float = 1.0,
@@ -457,13 +458,11 @@ def evaluate_reward(
     Returns:
         A :class:`RewardReport`.
     """
-    # world_of gives ground-truth rasters (see Args); its callers type it loosely, as returning object.
-    rasters_of = cast(Callable[[str], _CostRasters], world_of)
     paths, reached = planned_paths(reward, demos, cfg)
     haus, regrets, rel, lethal = [], [], [], 0
     for p, w in zip(paths, demos.windows):
         haus.append(hausdorff_m(p, w.path_ego, resolution_m=0.05))
-        world = rasters_of(w.area)
+        world = world_of(w.area)
         c_plan = path_cost(world.grid, world.cost, ego_to_world(w.pose_xyyaw, p))
         c_exp = path_cost(world.grid, world.cost, ego_to_world(w.pose_xyyaw, w.path_ego))
         if not math.isfinite(c_plan):
@@ -480,7 +479,7 @@ def evaluate_reward(
                 continue
             cost = _minmax_cost(reward[k], fov)  # one costmap per window, each path integrated once
             w = demos.windows[k]
-            world = rasters_of(w.area)
+            world = world_of(w.area)
             trajs = ann.trajectories  # the expert first
             integral = [_path_cost_integral(cost, t, demos.grid) for t in trajs]
             learned = [_mean(*x) for x in integral]

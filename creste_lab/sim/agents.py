@@ -52,7 +52,9 @@ _CAR_PALETTE = (
 )
 
 
-def keep_clear_of(boxes: Sequence[AgentBox], robot_xy: Sequence[float], clearance_m: float) -> list[AgentBox]:
+def keep_clear_of(
+    boxes: Sequence[AgentBox], robot_xy: np.ndarray | Sequence[float], clearance_m: float
+) -> list[AgentBox]:
     """Agents step aside for the robot: a box nearer than ``clearance_m`` to the robot's centre moves sideways.
 
     The tracks ignore the robot, so in a crowd they walk straight through it. Here a box passes the
@@ -302,7 +304,7 @@ def _footprint_ok(
     )  # fmt: skip
     normals = np.stack([-tangents[:, 1], tangents[:, 0]], axis=-1)
     world_pts = pts[:, None, :] + probes[None, :, :1] * tangents[:, None, :] + probes[None, :, 1:] * normals[:, None, :]
-    return _on_classes(world, world_pts, classes).all(axis=1)
+    return np.all(_on_classes(world, world_pts, classes), axis=1)
 
 
 def _longest_run(ok: np.ndarray) -> tuple[int, int]:

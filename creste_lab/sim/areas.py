@@ -138,4 +138,5 @@ def randomised_style(seed: int) -> AreaStyle:
     draw = {k: float(rng.uniform(lo, hi)) for k, (lo, hi) in STYLE_RANGES.items()}
     mix = rng.dirichlet([1.0, 1.0, 0.6])
     sky = mix @ np.array([_TRAIN_SKY, (172, 176, 182), (236, 170, 120)], dtype=np.float64)
-    return AreaStyle(sky_rgb=tuple(int(round(v)) for v in sky), palette_seed=10_000 + int(seed), **draw)
+    r, g, b = (int(round(v)) for v in sky)
+    return AreaStyle(sky_rgb=(r, g, b), palette_seed=10_000 + int(seed), **draw)

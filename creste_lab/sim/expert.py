@@ -211,7 +211,7 @@ def _window_around(grid: RasterGrid, ij_a: np.ndarray, ij_b: np.ndarray, margin_
     return _Window(max(0, int(lo[0])), min(grid.ny, int(hi[0])), max(0, int(lo[1])), min(grid.nx, int(hi[1])))
 
 
-def _check_endpoint(world: World, xy: np.ndarray, name: str) -> np.ndarray:
+def _check_endpoint(world: World, xy: np.ndarray | Sequence[float], name: str) -> np.ndarray:
     """Validate a start/goal point and return its cell (iy, ix)."""
     p = np.asarray(xy, dtype=np.float64).reshape(-1)
     if p.shape != (2,) or not np.all(np.isfinite(p)):

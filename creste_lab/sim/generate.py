@@ -27,6 +27,7 @@ import tempfile
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -34,14 +35,14 @@ from tqdm.auto import tqdm
 from creste_lab import __version__
 from creste_lab.config import PipelineConfig, get_preset
 from creste_lab.data.atomic import atomic_save_json, atomic_write_bytes, file_sha256
-from creste_lab.data.coda import CodaDataset, CodaWriter
+from creste_lab.data.coda import CodaDataset, CodaWriter, ImageFormat
 from creste_lab.data.npz import npz_bytes
 from creste_lab.geometry import intrinsics_from_fov, se3_inverse
 from creste_lab.sim.agents import AgentSet, keep_clear_of
 from creste_lab.sim.areas import AreaSpec, get_area, randomised_style
 from creste_lab.sim.expert import plan_expert_path, sample_route, smooth_path, time_parametrise
 from creste_lab.sim.gps import simulate_gps
-from creste_lab.sim.render import render_camera, render_lidar, rig_transforms, scene_window
+from creste_lab.sim.render import CameraRender, LidarRender, render_camera, render_lidar, rig_transforms, scene_window
 from creste_lab.sim.scene import World
 from creste_lab.sim.world import build_world
 from creste_lab.types import Calibration, GpsFix, SensorFrame, Trajectory
@@ -221,7 +222,8 @@ def render_frame(drive: SimulatedDrive, k: int, calib: Calibration | None = None
 
 
 def render_sensors(world: World, agents: AgentSet | None, pose_xyyaw: np.ndarray, t_s: float, cfg: PipelineConfig, seed: int, k: int,
-                   *, robot_clearance_m: float | None = None):  # fmt: skip
+                   *, robot_clearance_m: float | None = None,
+                   ) -> tuple[np.ndarray, LidarRender, CameraRender]:  # fmt: skip
     """Camera and LiDAR of the rig at a robot pose ``(x, y, yaw)`` and time: ``(T_world_lidar, LidarRender, CameraRender)``.
 
     The noise of render ``k`` comes from the ``(seed, k)`` streams, so a closed-loop caller that numbers
@@ -276,7 +278,8 @@ def generate_sequence(spec: GenerateSpec, out_root: str | Path, *, progress: boo
     atomic_save_json(gt / "agents.json", drive.agents.state_dict(), indent=1)
     for k in tqdm(range(spec.num_frames), desc=f"render {spec.area}/{seq}", disable=not progress or None):
         frame, lid, cam = render_frame(drive, k, calib, gps[k])
-        writer.write_frame(frame, raw_points=lid.sweep, image_format=spec.image_format)
+        # GenerateSpec.__post_init__ admits only 'jpg' and 'png' (a plain str field: specs come from JSON and the CLI)
+        writer.write_frame(frame, raw_points=lid.sweep, image_format=cast(ImageFormat, spec.image_format))
         depth_mm = np.clip(np.rint(cam.depth_m * 1000.0), 0, 65535).astype(np.uint16)
         atomic_write_bytes(gt / "frames" / f"{k}.npz", npz_bytes({"camera_depth_mm": depth_mm, "camera_terrain": cam.terrain,
                                                                    "camera_instance": cam.instance, "lidar_terrain": lid.terrain,
@@ -393,7 +396,9 @@ def compare_regenerated(root: str | Path, fresh_root: str | Path) -> VerifyRepor
     root, fresh_root = Path(root), Path(fresh_root)
     recorded = json.loads((root / "manifest.json").read_text())["files"]
     fresh = json.loads((fresh_root / "manifest.json").read_text())["files"]
-    identical, close, different = [], {}, {}
+    identical: list[str] = []
+    close: dict[str, str] = {}
+    different: dict[str, str] = {}
     fresh_data = CodaDataset(fresh_root)  # reads (and caches) each sequence's meta for the sweeps' slot count
     for rel in sorted(set(recorded) | set(fresh)):
         path = root / rel

@@ -289,7 +289,7 @@ def _classify(ways: list[_Way], relation_areas: list[_Area]) -> _Features:
         hw = t.get("highway")
         surface = t.get("surface", "")
         is_area = w.closed and (t.get("area") == "yes" or hw is None)
-        if hw in ROAD_WIDTH_M and not is_area:
+        if hw is not None and hw in ROAD_WIDTH_M and not is_area:
             f.roads.append(_Road(w, hw, _road_width(t, hw)))
         elif (hw in FOOT_WIDTH_M or t.get("footway") == "crossing") and not is_area:
             if t.get("footway") == "crossing" or t.get("cycleway") == "crossing" or t.get("path") == "crossing":

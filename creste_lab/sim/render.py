@@ -20,6 +20,7 @@ LiDAR sweep is instantaneous (no motion distortion); there are no cast shadows.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -71,7 +72,9 @@ class SceneWindow:
     """Coarse cell size in world cells."""
 
 
-def scene_window(world: World, centre_xy: np.ndarray, radius_m: float, agents: list[AgentBox] = (), coarse: int = 8) -> SceneWindow:
+def scene_window(
+    world: World, centre_xy: np.ndarray, radius_m: float, agents: Sequence[AgentBox] = (), coarse: int = 8
+) -> SceneWindow:
     """Crop the world to a square of half-size ``radius_m`` around ``centre_xy`` and stamp the agents."""
     g = world.grid
     res = g.resolution_m

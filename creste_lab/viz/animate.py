@@ -64,14 +64,16 @@ def ffmpeg_available() -> bool:
     return bool(animation.writers.is_available("ffmpeg"))
 
 
-def _writer(out: Path, fps: float):
+def _writer(out: Path, fps: float) -> animation.AbstractMovieWriter:
+    # The stubs type ``fps`` as int; the writers divide by it and format it, and matplotlib's own
+    # Animation.save passes them a float (1000 / interval), so a float fps is what they take.
     suffix = out.suffix.lower()
     if suffix == ".gif":
-        return animation.PillowWriter(fps=fps)
+        return animation.PillowWriter(fps=fps)  # type: ignore[arg-type]  # stub says int, float works (above)
     if suffix == ".mp4":
         if not ffmpeg_available():
             raise ValueError(f"cannot write {out}: MP4 needs ffmpeg on the PATH (not found); write a .gif instead")
-        return animation.FFMpegWriter(fps=fps)
+        return animation.FFMpegWriter(fps=fps)  # type: ignore[arg-type]  # stub says int, float works (above)
     raise ValueError(f"cannot write {out}: the animation file must end in .gif or .mp4, not {suffix or 'nothing'!r}")
 
 

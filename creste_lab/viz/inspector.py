@@ -36,6 +36,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -48,6 +49,9 @@ from creste_lab.viz.drawing import CounterfactualDraft, DrawingError, append_tra
 from creste_lab.viz.layers import BevLayer, BevProvider, class_legend_html, colorbar_html, learned_maps_or_reason
 from creste_lab.viz.mpl import terrain_to_rgb
 from creste_lab.viz.scene import add_camera, add_lidar, add_path, height_colors, make_server
+
+if TYPE_CHECKING:  # for annotations only; viser is imported when the server starts
+    from viser import GuiCheckboxHandle, GuiHtmlHandle
 
 __all__ = ["Inspector", "default_store_root", "add_bev_image", "BevProvider", "BevLayer", "chase_camera"]
 
@@ -220,6 +224,8 @@ class Inspector:
         return xy[: max(n, 1)]
 
     def _terrain_layer(self, frame: int) -> tuple[np.ndarray, BevGrid]:
+        if self.gt is None:
+            raise RuntimeError(f"inspector: the terrain layer needs the ground truth (sim_gt) of {self.sequence!r}")
         terr = bev_layer(self.gt.world, "terrain", self.T_world_lidar(frame), self.grid, fill=0).astype(np.uint8)
         return terrain_to_rgb(terr), self.grid
 
@@ -281,8 +287,8 @@ class Inspector:
             self.show_cfs = gui.add_checkbox("counterfactuals", True)
             gui.add_markdown("**BEV layers** (bottom to top; each at its own height above the ground)")
             self.layers_note = gui.add_markdown(self.learned_note, visible=bool(self.learned_note))
-            self.layer_boxes = {}
-            self.layer_legends = {}
+            self.layer_boxes: dict[str, GuiCheckboxHandle] = {}
+            self.layer_legends: dict[str, GuiHtmlHandle] = {}
             for name, layer in self.layers.items():
                 self._add_layer_gui(name, layer.visible)
         with gui.add_folder("Label generated candidates"):
@@ -589,7 +595,9 @@ class Inspector:
                     with self._layers_folder:
                         self._add_layer_gui(name, True)
                 else:
-                    self.layer_boxes[name].value = True
+                    # viser's handle declares ``value`` both as a property with a setter and as a props field;
+                    # mypy reads the setter as missing. Assigning is viser's documented way to tick a box.
+                    self.layer_boxes[name].value = True  # type: ignore[misc]
             self.show_frame(self.frame)
         return self._say(f"retrained in {time.perf_counter() - t0:.0f} s; showing {', '.join(new_layers) or 'the same layers'}")
 

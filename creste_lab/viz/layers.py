@@ -38,12 +38,18 @@ from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from creste_lab.config import PipelineConfig
 from creste_lab.geometry import BevGrid
 from creste_lab.viz.mpl import TERRAIN_RGB
+
+if TYPE_CHECKING:  # for annotations only; torch and the reward code are imported on first use
+    import torch
+
+    from creste_lab.reward.msfcn import MultiScaleFCN
 
 __all__ = ["BevProvider", "BevLayer", "colorbar_html", "class_legend_html", "colormap_rgb", "FrameMaps", "LearnedMaps",
            "learned_maps_or_reason", "LEARNED_LAYER_NAMES"]  # fmt: skip
@@ -155,9 +161,10 @@ def class_legend_html(classes, *, note: str = "") -> str:
     for c in sorted({int(c) for c in classes}):
         if c not in TERRAIN_RGB:
             continue
+        t = Terrain(c)
         items.append(f'<span style="white-space:nowrap;margin-right:8px"><span style="display:inline-block;width:10px;'
-                     f'height:10px;background:{_hex(TERRAIN_RGB[c])};border:1px solid #0003;margin-right:3px"></span>'
-                     f"{Terrain(c).name.lower().replace('_', ' ')}</span>")  # fmt: skip
+                     f'height:10px;background:{_hex(TERRAIN_RGB[t])};border:1px solid #0003;margin-right:3px"></span>'
+                     f"{t.name.lower().replace('_', ' ')}</span>")  # fmt: skip
     extra = f'<div style="opacity:0.75">{note}</div>' if note else ""
     return f'<div style="font-size:0.78em;line-height:1.5;margin:0 0 6px 0">{" ".join(items)}{extra}</div>'
 
@@ -180,7 +187,7 @@ class FrameMaps:
     """(Hr, Wr) float32 cost in [0, 1] on the reward grid (1 outside the FOV)."""
     lethal: np.ndarray
     """(Hr, Wr) bool LiDAR obstacle cells on the reward grid."""
-    reward_input: object
+    reward_input: torch.Tensor
     """(C, Hr, Wr) float32 torch tensor: the reward network's input (to retrain on)."""
     seconds: float
     """Wall time of the computation (encoder, reward, cost, images)."""
@@ -258,7 +265,7 @@ class LearnedMaps:
                 self._cache.popitem(last=False)
             return m
 
-    def reward_model(self):
+    def reward_model(self) -> MultiScaleFCN:
         """A fresh copy of the reward network (to fine-tune without touching the one in use)."""
         from creste_lab.reward.train import load_checkpoint
 
@@ -387,7 +394,7 @@ class LearnedMaps:
             return colorbar_html("viridis", lo, hi, "reward r(s), a.u. (higher = preferred); this frame's min to 98th percentile", fmt="{:.2f}",
                                  note=f"shown only inside the {b.fov_deg:.0f}° FOV the reward is trained on")  # fmt: skip
 
-        specs = {
+        specs: dict[str, tuple[Callable[[int], np.ndarray], BevGrid, str | Callable[[int], str]]] = {
             "encoder features (PCA)": (self.features_rgb, g,
                 '<div style="font-size:0.78em;margin:0 0 6px 0">the 32 static channels of the encoder\'s y<sub>BEV</sub> '
                 f"projected on their 3 principal components → R, G, B: similar colour = similar learned feature. {fov_note}.</div>"),
@@ -399,8 +406,13 @@ class LearnedMaps:
                 note=f'<span style="color:{_hex(LETHAL_RGB)}">■</span> LiDAR obstacle (lethal); outside the FOV (not shown) the cost is 1')),
             "reward": (self.reward_rgb, gr, reward_legend),
         }  # fmt: skip
-        return {name: BevLayer(lambda f, fn=fn, grid=grid: (fn(f), grid), legend, name in visible, self.cached)
+        return {name: BevLayer(_on_grid(fn, grid), legend, name in visible, self.cached)
                 for name, (fn, grid, legend) in specs.items()}  # fmt: skip
+
+
+def _on_grid(image: Callable[[int], np.ndarray], grid: BevGrid) -> BevProvider:
+    """A provider ``frame → (image(frame), grid)``."""
+    return lambda frame: (image(frame), grid)
 
 
 def _with_alpha(rgb: np.ndarray, opaque: np.ndarray) -> np.ndarray:

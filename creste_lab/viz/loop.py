@@ -15,7 +15,9 @@ import dataclasses
 import functools
 import logging
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -23,9 +25,14 @@ import torch
 from creste_lab.config import get_preset
 from creste_lab.data.coda import CodaDataset
 from creste_lab.geometry import BevGrid
-from creste_lab.reward.demos import sequence_demo_set
+from creste_lab.reward.demos import DemoSet, sequence_demo_set
 
-__all__ = ["sequence_demo_set", "make_retrain", "reward_rgb"]
+if TYPE_CHECKING:  # for annotations only; the training code is imported on the first retrain
+    from creste_lab.reward.annotations import AnnotationStore
+    from creste_lab.reward.msfcn import MultiScaleFCN
+    from creste_lab.viz.layers import BevProvider
+
+__all__ = ["sequence_demo_set", "make_retrain", "RetrainedRewardLayer", "reward_rgb"]
 
 log = logging.getLogger(__name__)
 
@@ -45,8 +52,9 @@ def reward_rgb(reward: np.ndarray, valid: np.ndarray | None = None) -> np.ndarra
 
 def make_retrain(root: str | Path, sequence: str, *, preset: str = "lab", epochs: int | None = None, seed: int = 0,
                  every: int = 5, name: str = "reward (retrained)", features: Callable | None = None,
-                 frame_features: Callable[[int], torch.Tensor] | None = None, init: Callable[[], torch.nn.Module] | None = None,
-                 ) -> Callable:  # fmt: skip
+                 frame_features: Callable[[int], torch.Tensor] | None = None,
+                 init: Callable[[], MultiScaleFCN] | None = None,
+                 ) -> Callable[[AnnotationStore], dict[str, BevProvider]]:  # fmt: skip
     """The inspector's retrain hook: ``store → {name: BevProvider}``.
 
     Each call trains on the expert windows starting at every ``every``-th frame and at every frame of
@@ -68,20 +76,21 @@ def make_retrain(root: str | Path, sequence: str, *, preset: str = "lab", epochs
         init: ``() → reward network`` to continue training (e.g. the shipped reward); default: a fresh MS-FCN.
 
     Returns:
-        ``retrain(store) -> {name: provider}``; the provider's ``model`` attribute is the trained network.
+        ``retrain(store) -> {name: provider}``, the provider a :class:`RetrainedRewardLayer` (its ``model`` is the
+        trained network).
     """
     from creste_lab.reward.active import counterfactual_inputs
     from creste_lab.reward.config import get_reward_preset, reward_grid
-    from creste_lab.reward.train import predict_reward, train_reward_model
+    from creste_lab.reward.train import train_reward_model
 
     if (features is None) != (frame_features is None):
         raise ValueError("make_retrain: give features and frame_features together (training and display inputs)")
     cfg = get_reward_preset(preset)
     spec = reward_grid(get_preset(preset).bev)
     every_frames = range(0, len(CodaDataset(root).poses(sequence).T_world_body), every)
-    demo_sets: dict[tuple[int, ...], object] = {}  # the last window set built
+    demo_sets: dict[tuple[int, ...], DemoSet] = {}  # the last window set built
 
-    def windows(frames: tuple[int, ...]):
+    def windows(frames: tuple[int, ...]) -> DemoSet:
         if frames not in demo_sets:
             demo_sets.clear()
             demo_sets[frames] = sequence_demo_set(root, sequence, preset=preset, frames=frames, features=features)
@@ -96,7 +105,7 @@ def make_retrain(root: str | Path, sequence: str, *, preset: str = "lab", epochs
         gt, traj = load_ground_truth(root, sequence), CodaDataset(root).poses(sequence)
         return lambda frame: torch.as_tensor(world_bev_features(gt.world, np.r_[traj.xyz_m[frame, :2], traj.yaw_rad[frame]], spec.grid))
 
-    def retrain(store) -> dict:
+    def retrain(store: AnnotationStore) -> dict[str, BevProvider]:
         annotated = {f for s, f in store.keys() if s == sequence}
         demos = windows(tuple(sorted(set(every_frames) | annotated)))
         irl = dataclasses.replace(cfg.irl, alpha=cfg.active.phase3_alpha, epochs=cfg.irl.epochs if epochs is None else epochs)
@@ -105,17 +114,33 @@ def make_retrain(root: str | Path, sequence: str, *, preset: str = "lab", epochs
             irl = dataclasses.replace(irl, alpha=0.0)
         log.info("retrain: %d windows, %d with counterfactuals, alpha %.2f, ranking weight %.2f", len(demos),
                  int(cf.has_cf.sum()), irl.alpha, irl.cf_rank_weight)  # fmt: skip
-        model = train_reward_model(demos, irl, cfg.msfcn, generator=torch.Generator().manual_seed(seed), **cf.train_kwargs(),
+        # cf.train_kwargs() spelled out: mypy cannot match its dict[str, Tensor | None] to the other keywords
+        model = train_reward_model(demos, irl, cfg.msfcn, generator=torch.Generator().manual_seed(seed),
+                                   cf_visits=cf.visits, cf_paths=cf.paths, cf_weights=cf.weights, cf_levels=cf.levels,
                                    model=None if init is None else init()).model  # fmt: skip
-        grid: BevGrid = demos.grid
         fov = demos.spec.fov_mask()  # the reward grid's own FOV, as training masks it
         show = frame_features if frame_features is not None else world_features()
-
-        def provider(frame: int) -> tuple[np.ndarray, BevGrid]:
-            r = predict_reward(model, torch.as_tensor(show(frame), dtype=torch.float32)[None])[0].numpy()
-            return reward_rgb(r, fov), grid
-
-        provider.model = model  # for notebooks and tests
-        return {name: provider}
+        return {name: RetrainedRewardLayer(model, show, fov, demos.grid)}
 
     return retrain
+
+
+@dataclass(frozen=True, eq=False)
+class RetrainedRewardLayer:
+    """The provider :func:`make_retrain`'s hook returns: ``frame → (reward colours, reward grid)``."""
+
+    model: MultiScaleFCN
+    """The trained network (for notebooks and tests)."""
+    features: Callable[[int], torch.Tensor]
+    """``frame → (C, H, W)`` the network's input."""
+    fov: np.ndarray
+    """(H, W) bool cells shown in colour (grey elsewhere)."""
+    grid: BevGrid
+    """The reward grid."""
+
+    def __call__(self, frame: int) -> tuple[np.ndarray, BevGrid]:
+        """The reward of a frame, coloured (:func:`reward_rgb`)."""
+        from creste_lab.reward.train import predict_reward
+
+        r = predict_reward(self.model, torch.as_tensor(self.features(frame), dtype=torch.float32)[None])[0].numpy()
+        return reward_rgb(r, self.fov), self.grid

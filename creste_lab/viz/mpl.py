@@ -60,10 +60,18 @@ def terrain_to_rgb(terrain: np.ndarray) -> np.ndarray:
     return _LUT[np.asarray(terrain, dtype=np.uint8)]
 
 
+def _rgb01(rgb: tuple[int, int, int]) -> tuple[float, float, float]:
+    """A 0–255 colour as matplotlib's 0–1 floats."""
+    r, g, b = rgb
+    return r / 255, g / 255, b / 255
+
+
 def terrain_legend(ax: Axes, classes: np.ndarray | None = None, **kw) -> Axes:
     """Add a legend of the terrain classes present in ``classes`` (all if None)."""
     present = sorted(set(np.unique(classes).tolist())) if classes is not None else [int(t) for t in Terrain]
-    handles = [Patch(color=np.array(TERRAIN_RGB[Terrain(c)]) / 255, label=Terrain(c).name.lower()) for c in present if c in iter(Terrain)]
+    known = {int(t) for t in Terrain}
+    handles = [Patch(color=_rgb01(TERRAIN_RGB[Terrain(c)]), label=Terrain(c).name.lower())
+               for c in present if c in known]  # fmt: skip
     ax.legend(handles=handles, fontsize=7, loc=kw.pop("loc", "upper right"), framealpha=0.8, **kw)
     return ax
 
