@@ -126,7 +126,7 @@ def train_runtime_weights(
     teacher: Path | None = None,
     teacher_nocf: Path | None = None,
     distill_inputs: tuple[str, ...] | None = None,
-    frame_norm: bool | None = None,
+    frame_norm: bool = False,
     annotations: Path | None = None,
     install: bool = False,
     progress: bool = True,
@@ -160,8 +160,7 @@ def train_runtime_weights(
         teacher_nocf: with ``distill``, the one ``reward_nocf/`` learns from (default: the shipped ``reward_gt_nocf``).
         distill_inputs: with ``distill``, the ``y_bev`` channel groups the rewards read (``static``, ``dynamic``,
             ``elevation``, ``semantic``; default: :class:`~creste_lab.reward.config.DistillConfig`'s).
-        frame_norm: with ``distill``, standardise each channel the rewards read per frame over the FOV (default:
-            :class:`~creste_lab.reward.config.DistillConfig`'s).
+        frame_norm: with ``distill``, standardise each channel the rewards read per frame over the FOV.
         annotations: with ``irl``, an annotation store of a person's labels that Phase III trains on.
         install: copy the result (encoder in fp16) into the package's ``weights/lab``.
         progress: progress bars.
@@ -184,7 +183,7 @@ def train_runtime_weights(
     enc = encoder or lab_weights("encoder")
     pairs = [(r, s) for r in (data or [sample_root()]) for s in CodaDataset(r).sequences()]
     held = [(r, s) for r in (heldout or []) for s in CodaDataset(r).sequences()]
-    if (distill_inputs is not None or frame_norm is not None) and method != "distill":
+    if (distill_inputs is not None or frame_norm) and method != "distill":
         raise ValueError("--distill-inputs and --frame-norm go with --method distill")
     if annotations is not None and method != "irl":
         raise ValueError("--annotations goes with --method irl (distillation learns from a teacher reward, not labels)")
@@ -199,8 +198,8 @@ def train_runtime_weights(
         dcfg = DistillConfig()
         if distill_inputs is not None:
             dcfg = dataclasses.replace(dcfg, input_groups=tuple(distill_inputs) or None)
-        if frame_norm is not None:
-            dcfg = dataclasses.replace(dcfg, frame_norm=frame_norm)
+        if frame_norm:
+            dcfg = dataclasses.replace(dcfg, frame_norm=True)
         rep = distill_runtime_reward(enc, pairs, out, teachers, every=every, seed=seed, config=dcfg, heldout=held,
                                      progress=progress)  # fmt: skip
     elif method == "irl":
