@@ -399,7 +399,7 @@ class RewardConfig:
     """Everything reward learning needs for one pipeline preset."""
 
     preset: str = "paper"
-    """Pipeline preset name (``creste_lab.config.PRESETS``)."""
+    """Pipeline preset name (:data:`creste_lab.presets.PRESET_NAMES`)."""
     msfcn: MsfcnConfig = field(default_factory=MsfcnConfig)
     irl: IrlConfig = field(default_factory=IrlConfig)
     demos: DemoConfig = field(default_factory=DemoConfig)
