@@ -211,6 +211,31 @@ def test_labels_positional_and_root_must_agree(captured_label_out, tmp_path, cap
     assert "give one" in capsys.readouterr().err and captured_label_out == []
 
 
+def test_labels_data_is_the_same_option_as_root(captured_label_out, tmp_path):
+    main(["labels", "--data", str(tmp_path)])
+    assert captured_label_out == [(tmp_path, tmp_path / "creste_labels" / "lab")]
+
+
+def test_consistent_names_keep_the_old_ones_as_aliases(monkeypatch, tmp_path):
+    """``evaluate --out`` and ``run --data`` are the names; ``--out-dir`` and ``--path`` still reach the same field."""
+    import creste_lab.commands.runtime as rt
+    import creste_lab.eval.commands as ev
+
+    seen = []
+    monkeypatch.setattr(ev, "run_comparison", lambda out, **kw: seen.append(("evaluate", Path(out))))
+    for flag in ("--out", "--out-dir"):
+        main(["evaluate", flag, str(tmp_path / flag), "--areas", "kamppi", "--methods", "geometric"])
+    assert seen == [("evaluate", tmp_path / "--out"), ("evaluate", tmp_path / "--out-dir")]
+    with pytest.raises(SystemExit, match="needs --data BAG"):
+        rt.run(source="bag", out=tmp_path / "r")
+
+
+def test_distill_options_need_the_distill_method(tmp_path, capsys):
+    code = _exit_code(["train-runtime-weights", "--method", "irl", "--frame-norm", "--out", str(tmp_path / "w")])
+    assert code == 1 and "--frame-norm go with --method distill" in capsys.readouterr().err
+    assert not (tmp_path / "w").exists()
+
+
 def test_view_default_store_is_not_inside_the_sample(tmp_path):
     from creste_lab.viz.inspector import default_store_root
 
