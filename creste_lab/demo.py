@@ -170,7 +170,8 @@ def _encoder_stage(root: Path, seq: str, lab_dir: Path, encoder_dir: Path, out: 
     from creste_lab.encoder.targets import LabelSetLabels
 
     model, _ = load_exported(encoder_dir)
-    src = LabelSetLabels(root, lab_dir, get_preset("lab"), teacher_channels=model.cfg.rgbd.teacher_channels, sequences=[seq])
+    src = LabelSetLabels(root, lab_dir, get_preset("lab"), teacher_channels=model.cfg.rgbd.teacher_channels,
+                         feature_downsample=model.cfg.rgbd.feature_downsample, sequences=[seq])
     with torch.no_grad():
         m = evaluate_encoder(model, src)
         s = src.load(*src.keys()[-1])

@@ -165,7 +165,6 @@ def train_runtime_weights(
         install: copy the result (encoder in fp16) into the package's ``weights/lab``.
         progress: progress bars.
     """
-    import dataclasses
     import shutil
 
     from creste_lab.data.coda import CodaDataset
@@ -195,11 +194,7 @@ def train_runtime_weights(
             raise ValueError(f"--method distill needs ground truth (sim_gt/) to read the teacher's inputs, and {bare[0]} "
                              f"has none ({len(bare)} of {len(pairs)} sequences); for your own drives use --method irl")
         teachers = {"reward": teacher or lab_weights("reward_gt"), "reward_nocf": teacher_nocf or lab_weights("reward_gt_nocf")}
-        dcfg = DistillConfig()
-        if distill_inputs is not None:
-            dcfg = dataclasses.replace(dcfg, input_groups=tuple(distill_inputs) or None)
-        if frame_norm:
-            dcfg = dataclasses.replace(dcfg, frame_norm=True)
+        dcfg = DistillConfig(input_groups=tuple(distill_inputs or ()) or None, frame_norm=frame_norm)
         rep = distill_runtime_reward(enc, pairs, out, teachers, every=every, seed=seed, config=dcfg, heldout=held,
                                      progress=progress)  # fmt: skip
     elif method == "irl":

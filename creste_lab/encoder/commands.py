@@ -126,9 +126,11 @@ def train_encoder(
     try:
         source: LabelSource
         if labels is None:
-            source = GroundTruthLabels(data, pipeline, teacher_channels=cfg.rgbd.teacher_channels, sequences=sequences, seed=cfg.train.seed)
+            source = GroundTruthLabels(data, pipeline, teacher_channels=cfg.rgbd.teacher_channels,
+                                       feature_downsample=cfg.rgbd.feature_downsample, sequences=sequences, seed=cfg.train.seed)
         else:
-            source = LabelSetLabels(data, labels, pipeline, teacher_channels=cfg.rgbd.teacher_channels, sequences=sequences)
+            source = LabelSetLabels(data, labels, pipeline, teacher_channels=cfg.rgbd.teacher_channels,
+                                    feature_downsample=cfg.rgbd.feature_downsample, sequences=sequences)
         torch.manual_seed(cfg.train.seed)
         model = CresteEncoder(cfg, pipeline)
         e1 = cfg.train.stage1_epochs if stage1_epochs is None else stage1_epochs

@@ -34,6 +34,7 @@ from torch import Tensor
 from creste_lab.config import PipelineConfig
 from creste_lab.data.classes import Terrain
 from creste_lab.data.coda import CodaDataset
+from creste_lab.encoder.config import RgbdConfig
 from creste_lab.encoder.model import feature_p2p
 from creste_lab.geometry import project_lidar_to_image
 from creste_lab.types import SensorFrame
@@ -152,18 +153,14 @@ def dilate_dynamic(dynamic: Tensor, resolution_m: float, half_width_m: float = D
 
 
 class _Base:
-    def __init__(self, root: str | Path, pipeline: PipelineConfig, *, teacher_channels: int, feature_downsample: int | None = None,
+    def __init__(self, root: str | Path, pipeline: PipelineConfig, *, teacher_channels: int, feature_downsample: int = RgbdConfig.feature_downsample,
                  sequences: list[str] | None = None, frame_stride: int = 1, dynamic_dilation_m: float = DYNAMIC_DILATION_M) -> None:  # fmt: skip
         self.root = Path(root)
         self.dynamic_dilation_m = dynamic_dilation_m
         self.ds = CodaDataset(self.root)
         self.pipeline = pipeline
         self.K = teacher_channels
-        if feature_downsample is None:  # the preset's one value (the label targets' stride is the encoder's)
-            from creste_lab.presets import preset_config
-
-            feature_downsample = preset_config(pipeline.name).labels.feature_downsample
-        self.down = feature_downsample
+        self.down = feature_downsample  # the encoder's feature stride (its config's, passed by the encoder commands)
         seqs = sequences if sequences is not None else self.ds.sequences()
         self._keys = [(s, f) for s in seqs for f in self.ds.frames(s)[::frame_stride]]
         cam = pipeline.camera
@@ -196,7 +193,7 @@ ELEVATION_TOP_M = 2.0
 class GroundTruthLabels(_Base):
     """Targets from the embedded world's ground truth (see the module docstring). Samples are cached."""
 
-    def __init__(self, root: str | Path, pipeline: PipelineConfig, *, teacher_channels: int, feature_downsample: int | None = None,
+    def __init__(self, root: str | Path, pipeline: PipelineConfig, *, teacher_channels: int, feature_downsample: int = RgbdConfig.feature_downsample,
                  sequences: list[str] | None = None, frame_stride: int = 1, seed: int = 0, dynamic_dilation_m: float = DYNAMIC_DILATION_M) -> None:  # fmt: skip
         super().__init__(root, pipeline, teacher_channels=teacher_channels, feature_downsample=feature_downsample, sequences=sequences,
                          frame_stride=frame_stride, dynamic_dilation_m=dynamic_dilation_m)  # fmt: skip
@@ -265,7 +262,7 @@ class LabelSetLabels(_Base):
     """Targets from a label set written by :func:`creste_lab.labels.writer.write_labels` (keyframes only)."""
 
     def __init__(self, root: str | Path, labels_root: str | Path, pipeline: PipelineConfig, *, teacher_channels: int,
-                 feature_downsample: int | None = None, sequences: list[str] | None = None, cache: bool = True,
+                 feature_downsample: int = RgbdConfig.feature_downsample, sequences: list[str] | None = None, cache: bool = True,
                  dynamic_dilation_m: float = DYNAMIC_DILATION_M) -> None:  # fmt: skip
         super().__init__(root, pipeline, teacher_channels=teacher_channels, feature_downsample=feature_downsample, sequences=sequences,
                          dynamic_dilation_m=dynamic_dilation_m)  # fmt: skip
