@@ -16,10 +16,15 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from creste_lab.geometry import BevGrid
+
+if TYPE_CHECKING:  # presets.py imports this module
+    from creste_lab.presets import PresetConfig
 
 __all__ = [
     "CameraConfig",
@@ -98,6 +103,24 @@ class RigConfig:
     """Footprint length (for collision checks)."""
     robot_width_m: float = 0.45
     """Footprint width."""
+    footprint_radius_m: float = 0.36
+    """Radius of the circle the arc planner's lethal check uses, metres: every planner built for a pipeline takes its
+    :attr:`~creste_lab.planning.arcs.ArcPlannerConfig.footprint_radius_m` from here
+    (:func:`~creste_lab.planning.navigator.navigator_for_rig`). It must cover the ``robot_length_m`` ×
+    ``robot_width_m`` box: at least its half-diagonal ``hypot(L/2, W/2)`` (0.3553 m for 0.55 × 0.45 m)."""
+
+    def __post_init__(self) -> None:
+        if not (self.robot_length_m > 0 and self.robot_width_m > 0):
+            raise ValueError(f"RigConfig: robot_length_m and robot_width_m must be > 0, got {self.robot_length_m} and "
+                             f"{self.robot_width_m}")  # fmt: skip
+        half_diagonal = math.hypot(self.robot_length_m / 2, self.robot_width_m / 2)
+        if not self.footprint_radius_m >= half_diagonal - 1e-9:
+            raise ValueError(
+                f"RigConfig.footprint_radius_m ({self.footprint_radius_m} m) must be at least the half-diagonal "
+                f"hypot(robot_length_m / 2, robot_width_m / 2) = {half_diagonal:.4f} m of the robot_length_m x "
+                f"robot_width_m = {self.robot_length_m} x {self.robot_width_m} m box, so that the planner's circle "
+                "covers the robot"
+            )
 
 
 @dataclass(frozen=True)
@@ -181,9 +204,10 @@ class PipelineConfig:
         return cls(**kwargs)
 
 
-def get_preset(name: str) -> PipelineConfig:
+def get_preset(name: str | PresetConfig) -> PipelineConfig:
     """The sensors, rig and grid of the preset called ``name`` (the ``pipeline`` branch of
-    :func:`creste_lab.presets.preset_config`, where every preset's values are written).
+    :func:`creste_lab.presets.preset_config`, where every preset's values are written; a
+    :class:`~creste_lab.presets.PresetConfig` gives its own ``pipeline``).
 
     Raises:
         ValueError: if ``name`` is not a preset; the message lists the valid names.

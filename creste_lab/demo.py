@@ -300,6 +300,7 @@ def _mission_stage(root: Path, seq: str, pipe, out: Path, length_m: float, figs:
     from creste_lab.eval.mission import MissionConfig, RouteProgress, mission_from_route, run_mission
     from creste_lab.eval.plots import plot_mission_map
     from creste_lab.eval.sensor_geometry import LidarGeometryCost
+    from creste_lab.planning.navigator import navigator_for_rig
     from creste_lab.sim.generate import GenerateSpec, plan_drive
 
     ds = CodaDataset(root)
@@ -317,10 +318,12 @@ def _mission_stage(root: Path, seq: str, pipe, out: Path, length_m: float, figs:
         "creste (sensors in the loop)": SensorLoopCost(pipe, drive.world, drive.agents, period_ticks=5,
                                                         obstacles=LidarGeometryCost(drive.world, grid, agents)),
     }  # fmt: skip
+    config = MissionConfig(navigator=navigator_for_rig(pipe.pipeline.rig))  # the planner's footprint is the rig's
     fig, axes = plt.subplots(1, 2, figsize=(14, 7))
     for ax, (name, src) in zip(axes, sources.items()):
         t0 = time.perf_counter()
-        mlog = run_mission(drive.world, mission, src, np.random.default_rng([0, 13]), agents=agents, config=MissionConfig(), method=name)
+        mlog = run_mission(drive.world, mission, src, np.random.default_rng([0, 13]), agents=agents, config=config,
+                           method=name)
         m = mission_metrics(mlog)
         tag = name.split(" ")[0]
         summary.update({f"mission.{tag}.interventions": float(m.interventions), f"mission.{tag}.NIR": m.nir,

@@ -11,11 +11,15 @@ Quantities that two stages must agree on are written once and derived for the ot
 - the encoder's feature stride (``encoder.rgbd.feature_downsample``) is the label targets' stride
   (``labels.feature_downsample``), so the teacher targets land on the encoder's feature grid;
 - the encoder's teacher channels (``encoder.rgbd.teacher_channels``) are the labels' PCA components;
-- the reward grid, its FOV and the robot footprint come from ``pipeline`` (``reward_grid(pipeline.bev)``,
-  ``pipeline.rig``).
+- the reward grid, its FOV and the robot footprint come from ``pipeline`` (``reward_grid(pipeline.bev)``; the arc
+  planner's footprint radius is ``pipeline.rig.footprint_radius_m``,
+  :func:`~creste_lab.planning.navigator.navigator_for_rig`).
 
 :class:`PresetConfig` checks these when it is built, so a hand-made tree that breaks one fails at once, naming the
 fields, instead of when a checkpoint meets data it does not fit.
+
+Functions that take a ``preset`` accept its name or the tree itself and resolve it once with :func:`preset_config`,
+so a hand-made tree is used as given; what they write records ``tree.name``.
 
 Example:
     >>> tree = preset_config("lab")

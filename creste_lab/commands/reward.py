@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from creste_lab.config import get_preset
 from creste_lab.data.atomic import atomic_save_json
+from creste_lab.presets import PresetConfig, preset_config
 from creste_lab.reward.active import annotate_windows, counterfactual_inputs, run_active_learning, select_for_annotation
 from creste_lab.reward.annotations import AnnotationStore
 from creste_lab.reward.annotator import WorldAnnotator
@@ -34,13 +34,15 @@ __all__ = ["train_reward", "counterfactuals", "active_learning", "eval_reward", 
 logger = logging.getLogger(__name__)
 
 
-def _config(preset: str, quick: bool | None) -> RewardConfig:
+def _config(preset: str | PresetConfig, quick: bool | None) -> RewardConfig:
     return get_reward_preset(preset, quick=quick)
 
 
-def load_demos(preset: str, areas: tuple[str, ...], cfg: RewardConfig, *, seed: int, max_windows: int | None) -> DemoSet:
-    """Expert windows of ``areas`` on the preset's reward grid (a random subset of ``max_windows``)."""
-    spec = reward_grid(get_preset(preset).bev)
+def load_demos(preset: str | PresetConfig, areas: tuple[str, ...], cfg: RewardConfig, *, seed: int,
+               max_windows: int | None) -> DemoSet:  # fmt: skip
+    """Expert windows of ``areas`` on the preset's reward grid (a random subset of ``max_windows``); ``preset`` is a
+    name or a :class:`~creste_lab.presets.PresetConfig` (its ``pipeline.bev``)."""
+    spec = reward_grid(preset_config(preset).pipeline.bev)
     return build_demo_set(areas, spec, cfg.demos, seed=seed, max_windows=max_windows, rng=np.random.default_rng(seed))
 
 
@@ -77,11 +79,12 @@ def train_reward(
     Returns:
         The output folder.
     """
-    cfg = _config(preset, quick)
+    tree = preset_config(preset)
+    cfg = _config(tree, quick)
     if alpha is None:
         alpha = cfg.active.phase3_alpha if annotations is not None else 0.0
     irl = dataclasses.replace(cfg.irl, alpha=alpha, epochs=cfg.irl.epochs if epochs is None else epochs)
-    demos = load_demos(preset, tuple(areas) or tuple(area_names("train")), cfg, seed=seed, max_windows=max_windows)
+    demos = load_demos(tree, tuple(areas) or tuple(area_names("train")), cfg, seed=seed, max_windows=max_windows)
     cf_kwargs: dict = {}
     if annotations is not None:
         cf = counterfactual_inputs(demos, AnnotationStore(annotations), cfg, irl=irl)
@@ -89,7 +92,7 @@ def train_reward(
         logger.info("train_reward: %d of %d windows have bad counterfactuals", int(cf.has_cf.sum()), len(demos))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_save_json(out / "config.json", {"reward": dataclasses.replace(cfg, irl=irl).to_dict(), "preset": preset,
+    atomic_save_json(out / "config.json", {"reward": dataclasses.replace(cfg, irl=irl).to_dict(), "preset": tree.name,
                                            "areas": list(areas), "seed": seed, "windows": len(demos)})  # fmt: skip
     train_reward_model(demos, irl, cfg.msfcn, generator=torch.Generator().manual_seed(seed), **cf_kwargs,
                        out_dir=out, config=dataclasses.replace(cfg, irl=irl), progress=progress)  # fmt: skip
@@ -129,9 +132,10 @@ def counterfactuals(
     Returns:
         The store folder.
     """
-    cfg = _config(preset, quick)
+    tree = preset_config(preset)
+    cfg = _config(tree, quick)
     cfg = dataclasses.replace(cfg, counterfactuals=dataclasses.replace(cfg.counterfactuals, method=method))
-    demos = load_demos(preset, tuple(areas) or tuple(area_names("train")), cfg, seed=seed, max_windows=max_windows)
+    demos = load_demos(tree, tuple(areas) or tuple(area_names("train")), cfg, seed=seed, max_windows=max_windows)
     limit = cfg.active.max_selected if max_samples is None else max_samples
     if checkpoint is not None:
         model = load_checkpoint(Path(checkpoint))
@@ -174,8 +178,10 @@ def eval_reward(
     Returns:
         The report as a dict (:class:`~creste_lab.reward.evaluate.RewardReport` fields).
     """
-    cfg = _config(preset, quick)
-    demos = load_demos(preset, tuple(areas) or tuple(area_names("heldout")), cfg, seed=seed + 1000, max_windows=max_windows)
+    tree = preset_config(preset)
+    cfg = _config(tree, quick)
+    demos = load_demos(tree, tuple(areas) or tuple(area_names("heldout")), cfg, seed=seed + 1000,
+                       max_windows=max_windows)
     model = load_checkpoint(Path(checkpoint))
     rep = evaluate_reward(predict_reward(model, demos.features), demos, cfg.irl, cached_world,
                           annotations=_heldout_annotations(demos, cfg, seed)).to_dict()  # fmt: skip
@@ -209,15 +215,16 @@ def active_learning(
     Returns:
         The output folder.
     """
-    cfg = _config(preset, quick)
+    tree = preset_config(preset)
+    cfg = _config(tree, quick)
     if rounds is not None:
         cfg = dataclasses.replace(cfg, active=dataclasses.replace(cfg.active, rounds=rounds))
     out = Path(out)
-    train = load_demos(preset, tuple(areas) or tuple(area_names("train")), cfg, seed=seed, max_windows=max_windows)
+    train = load_demos(tree, tuple(areas) or tuple(area_names("train")), cfg, seed=seed, max_windows=max_windows)
     res = run_active_learning(train, cfg, AnnotationStore(out / "annotations"), generator=torch.Generator().manual_seed(seed),
                               rng=np.random.default_rng(seed), out_dir=out, annotator=WorldAnnotator(cached_world, cfg.annotator),
                               progress=progress)  # fmt: skip
-    held = load_demos(preset, tuple(area_names("heldout")), cfg, seed=seed + 1000, max_windows=max_windows)
+    held = load_demos(tree, tuple(area_names("heldout")), cfg, seed=seed + 1000, max_windows=max_windows)
     anns = _heldout_annotations(held, cfg, seed)
     report = {"phase1": evaluate_reward(predict_reward(res.phase1.model, held.features), held, cfg.irl, cached_world,
                                         annotations=anns).to_dict()}  # fmt: skip

@@ -6,7 +6,7 @@ import dataclasses
 import logging
 import os
 from pathlib import Path
-from typing import TypedDict
+from typing import TYPE_CHECKING, TypedDict
 
 import torch
 import torch.distributed as dist
@@ -18,6 +18,9 @@ from creste_lab.encoder.export import export_encoder
 from creste_lab.encoder.model import CresteEncoder
 from creste_lab.encoder.targets import DYNAMIC_DILATION_M, GroundTruthLabels, LabelSetLabels, LabelSource, TeacherFrom
 from creste_lab.encoder.train import latest_checkpoint, load_checkpoint, train_stage
+
+if TYPE_CHECKING:  # presets.py imports creste_lab.encoder.config
+    from creste_lab.presets import PresetConfig
 
 __all__ = ["train_encoder", "load_run", "evaluate_runs", "format_table", "TABLE_METRICS"]
 
@@ -99,8 +102,11 @@ def train_encoder(
         ValueError: unknown preset, variant, splat mode or loss; an empty dataset.
         MissingLabelError: a sample's labels are missing.
     """
-    pipeline = get_preset(preset)
-    cfg = encoder_config(preset, variant)
+    from creste_lab.presets import preset_config
+
+    tree = preset_config(preset)
+    pipeline = tree.pipeline
+    cfg = encoder_config(tree, variant)
     overrides: _TrainOverrides = {}  # only the ones given; the rest stay the preset's
     if batch_size is not None:
         overrides["batch_size"] = batch_size
@@ -151,16 +157,21 @@ TABLE_METRICS = ("depth_absrel", "teacher_cosine", "elevation_mae_m", "static_ar
 """The issue's table columns, in order (see :func:`creste_lab.encoder.evaluate.sample_metrics`)."""
 
 
-def load_run(run: str | Path | None, *, preset: str = "lab", variant: str = "rgbd") -> CresteEncoder:
+def load_run(run: str | Path | None, *, preset: str | PresetConfig = "lab", variant: str = "rgbd") -> CresteEncoder:
     """The newest checkpoint of a run folder, or (``run=None``) the untrained network of ``preset``/``variant``.
 
-    The untrained network is what training starts from (seed of the preset's ``TrainConfig``; the
-    ImageNet trunk loaded, every other weight at its initialisation).
+    ``preset`` is a name or a :class:`~creste_lab.presets.PresetConfig`. The untrained network is what training
+    starts from (seed of the preset's ``TrainConfig``; the ImageNet trunk loaded, every other weight at its
+    initialisation). A checkpoint is built with the encoder settings it records, on the pipeline of ``preset`` when
+    the checkpoint names that preset (else on the named preset's).
     """
+    from creste_lab.presets import preset_config
+
+    tree = preset_config(preset)
     if run is None:
-        cfg = encoder_config(preset, variant)
+        cfg = encoder_config(tree, variant)
         torch.manual_seed(cfg.train.seed)
-        return CresteEncoder(cfg, get_preset(preset)).eval()
+        return CresteEncoder(cfg, tree.pipeline).eval()
     ck = latest_checkpoint(run)
     if ck is None:
         raise FileNotFoundError(f"{run}: no checkpoint under {Path(run) / 'checkpoints'}")
@@ -168,7 +179,7 @@ def load_run(run: str | Path | None, *, preset: str = "lab", variant: str = "rgb
 
     cfg = EncoderConfig.from_dict(json.loads(ck.read_text())["config"])
     cfg = dataclasses.replace(cfg, rgbd=dataclasses.replace(cfg.rgbd, pretrained=False, trunk_weights=None))
-    model = CresteEncoder(cfg, get_preset(cfg.preset))
+    model = CresteEncoder(cfg, tree.pipeline if cfg.preset == tree.name else get_preset(cfg.preset))
     info = load_checkpoint(ck, model)
     log.info("loaded %s (stage %d, epoch %d, step %d)", ck, info.stage, info.epoch, info.global_step)
     return model.eval()
@@ -179,7 +190,7 @@ def evaluate_runs(
     data: str | Path,
     labels: str | Path,
     *,
-    preset: str = "lab",
+    preset: str | PresetConfig = "lab",
     against: str = "ground_truth",
     sequences: list[str] | None = None,
     dynamic_dilation_m: float = DYNAMIC_DILATION_M,
@@ -191,7 +202,7 @@ def evaluate_runs(
         data: held-out dataset root.
         labels: its label set (``creste-lab labels``; labelled with the *training* PCA basis, so the
             teacher target is in the space the students were trained to predict).
-        preset: pipeline preset.
+        preset: pipeline preset (a name or a :class:`~creste_lab.presets.PresetConfig`).
         against: ``"ground_truth"`` (the embedded world's depth, instances, dynamic cells and elevation,
             with the label set's teacher target) or ``"labels"`` (everything from the label set).
         sequences: restrict to these sequences.
@@ -200,11 +211,14 @@ def evaluate_runs(
     """
     if against not in ("ground_truth", "labels"):
         raise ValueError(f"evaluate_runs: against must be 'ground_truth' or 'labels', got {against!r}")
-    pipeline = get_preset(preset)
+    from creste_lab.presets import preset_config
+
+    tree = preset_config(preset)
+    pipeline = tree.pipeline
     results: dict[str, dict[str, float]] = {}
     sources: dict[int, LabelSource] = {}
     for name, run in runs.items():
-        model = load_run(run, preset=preset)
+        model = load_run(run, preset=tree)
         K = model.cfg.rgbd.teacher_channels
         if K not in sources:
             ls = LabelSetLabels(data, labels, pipeline, teacher_channels=K, sequences=sequences, dynamic_dilation_m=dynamic_dilation_m)

@@ -56,12 +56,12 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import numpy as np
 import tyro
 
-from creste_lab.config import fast_mode, get_preset
+from creste_lab.config import PipelineConfig, fast_mode, get_preset
 from creste_lab.data.atomic import atomic_save_json, atomic_write_bytes, atomic_write_text
 from creste_lab.eval.costs import AgentObstacles, GeometricCost, OracleCost, TerrainBevFeatures
 from creste_lab.eval.metrics import MissionMetrics, aggregate, bootstrap_intervals, bootstrap_ratio, mission_metrics
@@ -78,9 +78,12 @@ from creste_lab.eval.replay import save_replay
 from creste_lab.eval.sensor_geometry import LidarGeometryCost, SensorGeometryConfig
 from creste_lab.geometry import BevGrid
 from creste_lab.planning.arcs import ArcPlannerConfig
-from creste_lab.planning.navigator import CostSource, LearnedCost, NavigatorConfig, RewardModel
+from creste_lab.planning.navigator import CostSource, LearnedCost, NavigatorConfig, RewardModel, navigator_for_rig
 from creste_lab.sim.areas import AreaSpec, get_area
 from creste_lab.sim.scene import AreaStyle, World
+
+if TYPE_CHECKING:  # for annotations only: presets.py pulls in every stage's config (and torch)
+    from creste_lab.presets import PresetConfig
 
 __all__ = [
     "ALL_METHODS",
@@ -250,7 +253,8 @@ class _Setup:
 
     world_seed: int
     world_resolution_m: float
-    preset: str
+    pipeline: PipelineConfig
+    """The preset's sensors, rig and BEV grid (frozen dataclasses: picklable for the workers)."""
     mission: MissionConfig
     sensor: SensorGeometryConfig
 
@@ -345,7 +349,7 @@ def _run_one(run: _Run) -> tuple[_Run, MissionLog, float, float]:
     env = _env(run.scope)
     world, mission = env["world"], env["missions"][run.mission]
     agents = _agents(run.scope, run.run_seed)
-    grid = get_preset(setup.preset).bev.grid
+    grid = setup.pipeline.bev.grid
     sensor = replace(setup.sensor, seed=run.run_seed)
     model = _STATE["models"].get(run.method)
     src = make_cost_source(run.method, world, grid, agents, reward_model=model, sensor=sensor)
@@ -576,9 +580,12 @@ def evaluate(
     Raises:
         ValueError: on an unknown area or method, bad counts, or a reward loader that cannot be imported.
     """
+    from creste_lab.presets import preset_config
+
+    tree = preset_config(preset)
     models: dict[str, RewardModel | SensorChain] = {}
     if "creste_sensors" in methods:
-        if (runtime_encoder is None or runtime_reward is None) and preset != "lab":
+        if (runtime_encoder is None or runtime_reward is None) and tree.name != "lab":
             raise ValueError(
                 "evaluate: creste_sensors with a preset other than 'lab' needs runtime_encoder and runtime_reward"
             )
@@ -588,7 +595,7 @@ def evaluate(
                             Path(runtime_reward or lab_weights("reward")))  # fmt: skip
         models["creste_sensors"] = chain
         log.info("evaluate: encoder in the loop: %s, %s", chain.encoder_dir, chain.reward_dir)
-    if shipped_rewards and preset == "lab" and reward_loader == "creste_lab.eval.learned:load_reward_model":
+    if shipped_rewards and tree.name == "lab" and reward_loader == "creste_lab.eval.learned:load_reward_model":
         from creste_lab.runtime.weights import lab_weights
 
         if reward_checkpoint is None and "creste" in methods:
@@ -602,7 +609,7 @@ def evaluate(
     return run_comparison(
         out, areas=areas, methods=methods, seed=seed, seeds=seeds, missions_per_area=missions_per_area,
         mission_length_m=mission_length_m, long_mission=long_mission, long_mission_min_m=long_mission_min_m,
-        long_mission_seeds=long_mission_seeds, world_resolution_m=world_resolution_m, preset=preset,
+        long_mission_seeds=long_mission_seeds, world_resolution_m=world_resolution_m, preset=tree,
         goal_weight=goal_weight, preemptive_operator=preemptive_operator, workers=workers, n_boot=n_boot,
         reward_models=models, figures=figures, replays=replays,
     )  # fmt: skip
@@ -621,7 +628,7 @@ def run_comparison(
     long_mission_min_m: float = 1000.0,
     long_mission_seeds: int = 1,
     world_resolution_m: float = 0.2,
-    preset: str = "lab",
+    preset: str | PresetConfig = "lab",
     goal_weight: float | None = None,
     preemptive_operator: bool = False,
     workers: int = 1,
@@ -637,6 +644,10 @@ def run_comparison(
     ``creste_sensors`` takes a :class:`SensorChain` (``{"creste_sensors": chain}``). Methods ``creste`` /
     ``creste_nocf`` missing from ``reward_models`` are reported as "n/a". With
     ``mission_config`` given, ``goal_weight`` and ``preemptive_operator`` are not applied to it.
+    ``preset`` is a name or a :class:`~creste_lab.presets.PresetConfig`: the navigator plans on its
+    ``pipeline.bev`` grid with its ``pipeline.rig.footprint_radius_m`` (also applied to a given ``mission_config``,
+    :func:`~creste_lab.planning.navigator.navigator_for_rig`); the LiDAR rendered is ``sensor``'s preset (default:
+    the one of this name).
     """
     _check_arguments(methods, {"seeds": seeds, "missions_per_area": missions_per_area,
                                "long_mission_seeds": long_mission_seeds, "n_boot": n_boot})  # fmt: skip
@@ -726,7 +737,7 @@ def _plan_comparison(
     long_mission_min_m: float,
     long_mission_seeds: int,
     world_resolution_m: float,
-    preset: str,
+    preset: str | PresetConfig,
     goal_weight: float | None,
     preemptive_operator: bool,
     sensor: SensorGeometryConfig | None,
@@ -734,6 +745,9 @@ def _plan_comparison(
     reward_models: Mapping[str, RewardModel | SensorChain] | None,
 ) -> _Plan:
     """The :class:`_Plan` of :func:`run_comparison`'s arguments (fast mode shrinks the counts and lengths)."""
+    from creste_lab.presets import preset_config
+
+    pipeline = preset_config(preset).pipeline
     specs = [get_area(a) for a in areas]
     fast = fast_mode()
     if fast:
@@ -742,7 +756,9 @@ def _plan_comparison(
         long_min = long_mission_min_m
     if mission_config is None:
         mission_config = _default_mission_config(goal_weight, preemptive_operator)
-    setup = _Setup(seed, world_resolution_m, preset, mission_config, sensor or SensorGeometryConfig(preset=preset))
+    mission_config = replace(mission_config, navigator=navigator_for_rig(pipeline.rig, mission_config.navigator))
+    sensor = sensor or SensorGeometryConfig(preset=pipeline.name)
+    setup = _Setup(seed, world_resolution_m, pipeline, mission_config, sensor)
     models: dict[str, RewardModel | SensorChain | None] = {
         "creste": None, "creste_nocf": None, **(reward_models or {})
     }  # fmt: skip
@@ -980,7 +996,7 @@ def _write_summary(
         "seed": setup.world_seed, "seeds": plan.seeds, "areas": list(plan.areas), "methods": list(plan.methods),
         "ran": plan.run_methods, "fast_mode": plan.fast, "missions_per_area": plan.missions_per_area,
         "mission_length_m": list(plan.mission_length_m), "world_resolution_m": setup.world_resolution_m,
-        "preset": setup.preset, "workers": workers,
+        "preset": setup.pipeline.name, "workers": workers,
         "goal_weight": setup.mission.navigator.arcs.goal_weight,
         "preemptive_operator": setup.mission.operator.preemptive,
         "sensor_geometry": {k: getattr(setup.sensor, k) for k in setup.sensor.__dataclass_fields__},

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -26,6 +26,9 @@ from creste_lab.eval.costs import AgentObstacles, SimFrame
 from creste_lab.geometry import BevGrid
 from creste_lab.planning.navigator import TorchRewardModel
 from creste_lab.sim.scene import World
+
+if TYPE_CHECKING:  # for annotations only: presets.py pulls in every stage's config (the reward package)
+    from creste_lab.presets import PresetConfig
 
 __all__ = ["CheckpointRewardModel", "RewardGtFeatures", "load_reward_model"]
 
@@ -62,12 +65,13 @@ class CheckpointRewardModel(TorchRewardModel):
         return RewardGtFeatures(world, agents)
 
 
-def load_reward_model(path: str | Path, preset: str = "lab") -> CheckpointRewardModel:
+def load_reward_model(path: str | Path, preset: str | PresetConfig = "lab") -> CheckpointRewardModel:
     """Load a ``creste-lab reward train`` checkpoint folder as a navigator reward model.
 
     Args:
         path: the folder holding ``reward.safetensors`` and ``reward.json``.
-        preset: the pipeline preset whose reward grid the model was trained on.
+        preset: the pipeline preset whose reward grid the model was trained on (a name or a
+            :class:`~creste_lab.presets.PresetConfig`).
 
     Returns:
         The :class:`CheckpointRewardModel`.
@@ -75,10 +79,10 @@ def load_reward_model(path: str | Path, preset: str = "lab") -> CheckpointReward
     Raises:
         FileNotFoundError / ValueError: from :func:`creste_lab.reward.train.load_checkpoint`.
     """
-    from creste_lab.config import get_preset
+    from creste_lab.presets import preset_config
     from creste_lab.reward.config import reward_grid
     from creste_lab.reward.train import load_checkpoint
 
-    spec = reward_grid(get_preset(preset).bev)
+    spec = reward_grid(preset_config(preset).pipeline.bev)
     module = load_checkpoint(Path(path))
     return CheckpointRewardModel(module, spec.grid, spec.grid, spec.fov_mask(), Path(path))

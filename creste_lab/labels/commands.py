@@ -54,18 +54,18 @@ def labels(
     """
     from contextlib import nullcontext
 
-    from creste_lab.config import get_preset
     from creste_lab.data.atomic import created_dir_cleanup
-    from creste_lab.labels.pipeline import label_config
     from creste_lab.labels.writer import default_label_dir, parse_shard, write_labels
+    from creste_lab.presets import preset_config
 
+    tree = preset_config(preset)
     cfg = None
     if teacher_scale is not None:  # LabelConfig rejects a scale <= 0
-        cfg = dataclasses.replace(label_config(get_preset(preset)), teacher_scale=float(teacher_scale))
-    out = Path(out) if out is not None else default_label_dir(root, preset)
+        cfg = dataclasses.replace(tree.labels, teacher_scale=float(teacher_scale))
+    out = Path(out) if out is not None else default_label_dir(root, tree.name)
     sharded = parse_shard(shard)[1] > 1
     with nullcontext() if sharded else created_dir_cleanup(out, keep_if_any=("*/labels/*.npz", "*/image/*.npz")):
-        path = write_labels(root, preset=preset, out=out, shard=shard, sequences=list(sequences) or None, limit=limit,
+        path = write_labels(root, preset=tree, out=out, shard=shard, sequences=list(sequences) or None, limit=limit,
                             teacher_checkpoint=teacher_checkpoint, progress=progress, cfg=cfg)  # fmt: skip
     log.info("labels written to %s", path)
     return path

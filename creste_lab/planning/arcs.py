@@ -59,7 +59,9 @@ class ArcPlannerConfig:
     range (the paper's "goal ≈ 1/10 of the learned cost"); at 0.1 the goal term decided, and the true
     cost hardly beat geometry alone (``docs/benchmark.md``, section 3)."""
     footprint_radius_m: float = 0.36
-    """Radius of the circle bounding the robot (the lab rig's 0.55 × 0.45 m box), metres."""
+    """Radius of the circle bounding the robot, metres. The default is :class:`~creste_lab.config.RigConfig`'s (the
+    circle around its 0.55 × 0.45 m box); a planner built for a pipeline takes its rig's
+    (:func:`~creste_lab.planning.navigator.navigator_for_rig`)."""
     unknown_cost: float = 1.0
     """Cost read by samples outside the cost map."""
 

@@ -65,6 +65,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections.abc import Callable
@@ -73,6 +74,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from creste_lab.config import RigConfig
 from creste_lab.geometry import BevGrid
 from creste_lab.planning.arcs import ArcPlannerConfig, ArcScores, ArcSet, make_arcs, score_arcs
 from creste_lab.planning.global_planner import GlobalPlannerConfig, SubgoalTracker, carrot
@@ -89,6 +91,7 @@ __all__ = [
     "NavigatorConfig",
     "RewardModel",
     "TorchRewardModel",
+    "navigator_for_rig",
     "plan_step",
     "resample_bev",
     "reward_to_cost",
@@ -375,6 +378,28 @@ class NavigatorConfig:
 
 
 _DEFAULTS = NavigatorConfig()
+
+
+def navigator_for_rig(rig: RigConfig, config: NavigatorConfig = _DEFAULTS) -> NavigatorConfig:
+    """``config`` with the arc planner's footprint radius taken from the robot's rig.
+
+    The robot's size is written once, in :attr:`RigConfig.footprint_radius_m <creste_lab.config.RigConfig>`; the
+    runtime pipeline, the closed-loop evaluation and the demo build their planner through this, so a rig with a
+    larger robot makes the same arcs infeasible everywhere. A ``config`` whose footprint was set to something other
+    than the default and the rig's is overridden with a warning (set the rig's field instead).
+
+    Example:
+        >>> navigator_for_rig(RigConfig(footprint_radius_m=0.5)).arcs.footprint_radius_m
+        0.5
+    """
+    radius = rig.footprint_radius_m
+    given = config.arcs.footprint_radius_m
+    if given == radius:
+        return config
+    if given != _DEFAULTS.arcs.footprint_radius_m:
+        log.warning("NavigatorConfig.arcs.footprint_radius_m = %s is replaced by the rig's footprint_radius_m = %s "
+                    "(the robot's size lives in RigConfig)", given, radius)  # fmt: skip
+    return dataclasses.replace(config, arcs=dataclasses.replace(config.arcs, footprint_radius_m=radius))
 
 
 @dataclass(frozen=True, eq=False)

@@ -30,6 +30,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -39,6 +40,9 @@ from torch import Tensor
 from creste_lab.geometry import BevGrid
 from creste_lab.reward.bev_inputs import world_bev_cost, world_bev_features
 from creste_lab.reward.config import DemoConfig, RewardGridSpec
+
+if TYPE_CHECKING:  # presets.py imports creste_lab.reward.config, as this package does
+    from creste_lab.presets import PresetConfig
 
 __all__ = [
     "sequence_demo_set",
@@ -359,7 +363,8 @@ def balanced_resample(deviations_m: np.ndarray, rng: np.random.Generator, *, bin
     return np.concatenate(idx)
 
 
-def sequence_demo_set(root: str | Path, sequence: str, *, preset: str = "lab", frames: Sequence[int] | None = None, every: int = 5,
+def sequence_demo_set(root: str | Path, sequence: str, *, preset: str | PresetConfig = "lab",
+                      frames: Sequence[int] | None = None, every: int = 5,
                       features: Callable[[DemoWindow], Tensor] | None = None) -> DemoSet:  # fmt: skip
     """Expert windows starting at ``frames`` (default: every ``every``-th frame) of a recorded or generated sequence.
 
@@ -370,6 +375,8 @@ encoder_window_features`) — or, by default, the ground-truth structured BEV of
 
     Ground truth (``sim_gt/``, :func:`~creste_lab.data.groundtruth.has_ground_truth`) is optional: without it the
     windows have no hidden cost (``cost`` is None; training does not need it) and ``features`` must be given.
+    ``preset`` (a name or a :class:`~creste_lab.presets.PresetConfig`) gives the reward grid (its ``pipeline.bev``)
+    and the window settings (its ``reward.demos``, quick under ``CRESTE_LAB_FAST``).
 
     Returns:
         A :class:`DemoSet` whose keys are ``(sequence, frame)`` (as the inspector stores annotations).
@@ -377,11 +384,12 @@ encoder_window_features`) — or, by default, the ground-truth structured BEV of
     Raises:
         ValueError: no usable window, or neither ``features`` nor ground truth.
     """
-    from creste_lab.config import get_preset
     from creste_lab.data.coda import CodaDataset
     from creste_lab.data.groundtruth import has_ground_truth, load_ground_truth
+    from creste_lab.presets import preset_config
     from creste_lab.reward.config import get_reward_preset, reward_grid
 
+    tree = preset_config(preset)
     ds = CodaDataset(root)
     gt = load_ground_truth(root, sequence) if has_ground_truth(root, sequence) else None
     if gt is None and features is None:
@@ -389,8 +397,8 @@ encoder_window_features`) — or, by default, the ground-truth structured BEV of
                          "windows need features=... (e.g. the encoder's y_bev, runtime.weights.encoder_window_features)")
     traj = ds.poses(sequence)
     poses = np.c_[traj.xyz_m[:, :2], traj.yaw_rad]
-    spec = reward_grid(get_preset(preset).bev)
-    cfg = get_reward_preset(preset).demos
+    spec = reward_grid(tree.pipeline.bev)
+    cfg = get_reward_preset(tree).demos
     starts = list(frames) if frames is not None else list(range(0, len(poses), every))
     windows = []
     for k in starts:

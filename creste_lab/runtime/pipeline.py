@@ -45,7 +45,14 @@ import torch
 
 from creste_lab.config import PipelineConfig
 from creste_lab.geometry import BevGrid
-from creste_lab.planning.navigator import CostMap, NavCommand, NavigatorConfig, plan_step, reward_to_cost
+from creste_lab.planning.navigator import (
+    CostMap,
+    NavCommand,
+    NavigatorConfig,
+    navigator_for_rig,
+    plan_step,
+    reward_to_cost,
+)
 from creste_lab.runtime.contract import ContractError, check_frame
 from creste_lab.runtime.precision import PRECISIONS, Candidate, PrecisionChoice, resolve_precision, time_per_call
 from creste_lab.types import SensorFrame
@@ -173,7 +180,8 @@ class CrestePipeline:
             e.g. to compute the features a reward is trained on).
         pipeline: the pipeline preset the encoder was exported for.
         config: runtime settings.
-        navigator: planner settings.
+        navigator: planner settings; its arcs' footprint radius is the rig's (``pipeline.rig.footprint_radius_m``,
+            :func:`~creste_lab.planning.navigator.navigator_for_rig`), which :attr:`navigator` then holds.
         contract_path: the ``contract.json`` the contract came from, named in contract errors.
 
     With ``precision="auto"`` the constructor times the candidate settings (1.2–1.5 s for the ``lab`` chain on
@@ -187,6 +195,7 @@ class CrestePipeline:
         from creste_lab.planning.arcs import make_arcs
         from creste_lab.reward.config import reward_grid
 
+        navigator = navigator_for_rig(pipeline.rig, navigator)  # the robot's size lives in the rig
         self.config, self.pipeline, self.contract, self.navigator = config, pipeline, contract, navigator
         self.contract_path = contract_path
         if config.threads is not None:

@@ -43,6 +43,7 @@ from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
 
 if TYPE_CHECKING:  # for annotations only; the functions import them where they use them
     from creste_lab.data.groundtruth import WorldCrop
+    from creste_lab.presets import PresetConfig
     from creste_lab.reward.demos import DemoSet
 
 __all__ = ["WEIGHTS_ROOT", "lab_weights", "lab_weight_hashes", "update_lab_hashes", "pack_export", "encoder_window_features",
@@ -155,7 +156,8 @@ def encoder_window_features(pipeline, root: str | Path, sequence: str):
 
 
 def train_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str | Path, str]], out_dir: str | Path, *,
-                         preset: str = "lab", every: int = 2, seed: int = 0, quick: bool | None = None, rounds: int | None = None,
+                         preset: str | PresetConfig = "lab", every: int = 2, seed: int = 0, quick: bool | None = None,
+                         rounds: int | None = None,
                          heldout: Sequence[tuple[str | Path, str]] = (), annotations: str | Path | None = None,
                          progress: bool = True) -> dict:  # fmt: skip
     """Train the runtime's reward on the encoder's output: Phase I (→ ``reward_nocf/``) and Phases II–III (→ ``reward/``).
@@ -175,7 +177,8 @@ def train_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str 
         sequences: ``(root, sequence)`` CODa-layout sequences to train on (recorded or generated).
         out_dir: writes ``reward/``, ``reward_nocf/``, ``annotations/`` (the simulated operator's; or a copy of
             ``annotations``' labels it trained on) and ``report.json``.
-        preset: reward preset.
+        preset: reward preset (a name or a :class:`~creste_lab.presets.PresetConfig`: its reward branch, and its
+            pipeline's reward grid for the windows); the checkpoints record its name.
         every: a window starts at every ``every``-th frame.
         seed: seed of initialisation, shuffling and counterfactual sampling.
         quick: the preset's quick settings (default: follow ``CRESTE_LAB_FAST``).
@@ -187,16 +190,18 @@ def train_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str 
     Returns:
         The report (also written to ``report.json``).
     """
+    from creste_lab.presets import preset_config
     from creste_lab.reward.active import run_active_learning
     from creste_lab.reward.annotations import AnnotationStore
     from creste_lab.reward.annotator import WorldAnnotator
     from creste_lab.reward.config import get_reward_preset
     from creste_lab.reward.train import save_checkpoint
 
+    tree = preset_config(preset)
     out = Path(out_dir)
     # Perception only, in fp32 on every machine: the reward's training features do not depend on the CPU.
     pipe = CrestePipeline.from_exports(encoder_dir, None, RuntimeConfig(precision="fp32"))
-    cfg = get_reward_preset(preset, quick=quick)
+    cfg = get_reward_preset(tree, quick=quick)
     if rounds is not None:
         cfg = dataclasses.replace(cfg, active=dataclasses.replace(cfg.active, rounds=rounds))
     store = AnnotationStore(out / "annotations")
@@ -205,7 +210,7 @@ def train_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str 
         for key in given.keys():
             if key not in store:
                 store.save(given.load(*key))
-    demos, worlds = _encoder_demos(pipe, sequences, preset, every, store=store)
+    demos, worlds = _encoder_demos(pipe, sequences, tree, every, store=store)
     simulated = len(worlds) == len(sequences)
     annotator = WorldAnnotator(worlds.__getitem__, cfg.annotator) if simulated else None
     log.info("runtime reward: %d windows, %d input channels, %d labelled; counterfactuals labelled by %s", len(demos),
@@ -213,7 +218,7 @@ def train_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str 
     res = run_active_learning(demos, cfg, store, generator=torch.Generator().manual_seed(seed), rng=np.random.default_rng(seed),
                               out_dir=out / "phases", annotator=annotator, progress=progress)  # fmt: skip
     enc_rec = json.loads((Path(encoder_dir) / "contract.json").read_text())
-    extra = {"input": "encoder y_bev", "encoder_outputs": enc_rec["contract"]["outputs"]["y_bev"], "preset": preset,
+    extra = {"input": "encoder y_bev", "encoder_outputs": enc_rec["contract"]["outputs"]["y_bev"], "preset": tree.name,
              "sequences": [f"{r}:{s}" for r, s in sequences],
              "annotator": "simulated" if simulated else "the annotation store (a person)"}  # fmt: skip
     final = res.rounds[-1].train.model if res.rounds else res.phase1.model
@@ -224,13 +229,14 @@ def train_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str 
                     "to_label": [f"{s}:{f}" for s, f in sorted({k for r in res.rounds for k in r.selected if k not in store})]}
     if heldout:
         report.update(score_rewards(encoder_dir, {"nocf": out / "reward_nocf", "cf": out / "reward"}, heldout,
-                                    out / "heldout_annotations", preset=preset, every=every, seed=seed))  # fmt: skip
+                                    out / "heldout_annotations", preset=tree, every=every, seed=seed))  # fmt: skip
     atomic_save_json(out / "report.json", report)
     return report
 
 
 def distill_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str | Path, str]], out_dir: str | Path,
-                           teachers: Mapping[str, str | Path], *, preset: str = "lab", every: int = 2, seed: int = 0,
+                           teachers: Mapping[str, str | Path], *, preset: str | PresetConfig = "lab", every: int = 2,
+                           seed: int = 0,
                            config=None, heldout: Sequence[tuple[str | Path, str]] = (), progress: bool = True) -> dict:  # fmt: skip
     """Distil teacher rewards (trained on the structured ground-truth BEV) into rewards on the encoder's output.
 
@@ -244,7 +250,8 @@ def distill_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[st
         out_dir: writes one checkpoint folder per teacher (``out_dir / name``) and ``report.json``.
         teachers: ``{name: reward checkpoint folder}`` trained on the ground-truth BEV (e.g. ``{"reward":
             lab_weights("reward_gt"), "reward_nocf": lab_weights("reward_gt_nocf")}``).
-        preset: reward preset (grid, demonstrations and the student's widths).
+        preset: reward preset, a name or a :class:`~creste_lab.presets.PresetConfig` (grid, demonstrations and the
+            student's widths); the checkpoints record its name.
         every: a window starts at every ``every``-th frame.
         seed: seed of initialisation and shuffling.
         config: a :class:`~creste_lab.reward.config.DistillConfig` (default: its defaults).
@@ -254,37 +261,41 @@ def distill_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[st
     Returns:
         The report (also written to ``report.json``).
     """
+    from creste_lab.presets import preset_config
     from creste_lab.reward.config import DistillConfig, get_reward_preset, y_bev_channels
     from creste_lab.reward.distill import distill_reward
     from creste_lab.reward.train import load_checkpoint, predict_reward, save_checkpoint
 
+    tree = preset_config(preset)
     out = Path(out_dir)
     cfg = config or DistillConfig()
     pipe = CrestePipeline.from_exports(encoder_dir, None, RuntimeConfig(precision="fp32"))
-    student, worlds = _encoder_demos(pipe, sequences, preset, every, require_ground_truth="distill_runtime_reward")
+    student, worlds = _encoder_demos(pipe, sequences, tree, every, require_ground_truth="distill_runtime_reward")
     teacher_in = _ground_truth_twin(student, worlds)
     log.info("distilling %s into %d encoder windows (%d channels)", list(teachers), len(student), student.features.shape[1])
     enc_rec = json.loads((Path(encoder_dir) / "contract.json").read_text())
     names = enc_rec["contract"]["outputs"]["y_bev"]
     channels = None if cfg.input_groups is None else y_bev_channels(names, cfg.input_groups)
     report: dict = {"windows": len(student), "method": "distilled", "config": dataclasses.asdict(cfg)}
+    reward_cfg = get_reward_preset(tree)
     for k, (name, tdir) in enumerate(teachers.items()):
         target = predict_reward(load_checkpoint(Path(tdir)), teacher_in.features)
-        res = distill_reward(student, target, get_reward_preset(preset).msfcn, cfg, channels=channels,
+        res = distill_reward(student, target, reward_cfg.msfcn, cfg, channels=channels,
                              generator=torch.Generator().manual_seed(seed + k), progress=progress)  # fmt: skip
-        extra = {"input": "encoder y_bev", "encoder_outputs": enc_rec["contract"]["outputs"]["y_bev"], "preset": preset,
-                 "method": "distilled", "teacher": str(tdir), "teacher_sha256": file_sha256(Path(tdir) / "reward.safetensors"),
-                 "distill": dataclasses.asdict(cfg), "seed": seed + k, "sequences": [f"{r}:{s}" for r, s in sequences]}  # fmt: skip
-        save_checkpoint(res.model, out / name, extra=extra, config=get_reward_preset(preset))
+        extra = {"input": "encoder y_bev", "encoder_outputs": enc_rec["contract"]["outputs"]["y_bev"],
+                 "preset": tree.name, "method": "distilled", "teacher": str(tdir),
+                 "teacher_sha256": file_sha256(Path(tdir) / "reward.safetensors"), "distill": dataclasses.asdict(cfg),
+                 "seed": seed + k, "sequences": [f"{r}:{s}" for r, s in sequences]}  # fmt: skip
+        save_checkpoint(res.model, out / name, extra=extra, config=reward_cfg)
         report[f"history_{name}"] = res.history
     if heldout:
         report.update(score_rewards(encoder_dir, {n: out / n for n in teachers}, heldout, out / "heldout_annotations",
-                                    preset=preset, every=every, seed=seed, teachers=teachers))  # fmt: skip
+                                    preset=tree, every=every, seed=seed, teachers=teachers))  # fmt: skip
     atomic_save_json(out / "report.json", report)
     return report
 
 
-def _encoder_demos(pipe, pairs, preset: str, every: int, *, store=None,
+def _encoder_demos(pipe, pairs, preset: PresetConfig, every: int, *, store=None,
                    require_ground_truth: str | None = None) -> tuple[DemoSet, dict[str, WorldCrop]]:  # fmt: skip
     """Windows of ``(root, sequence)`` pairs with encoder features, and ``{window.area: world crop}`` of the pairs
     that have ground truth (each window's ``area`` becomes ``"{root name}:{sequence}"``).
@@ -324,7 +335,7 @@ def _ground_truth_twin(demos, worlds: dict[str, WorldCrop]):
 
 
 def score_rewards(encoder_dir: str | Path, rewards: Mapping[str, str | Path], pairs: Sequence[tuple[str | Path, str]],
-                  store_dir: str | Path, *, preset: str = "lab", every: int = 2, seed: int = 0,
+                  store_dir: str | Path, *, preset: str | PresetConfig = "lab", every: int = 2, seed: int = 0,
                   teachers: Mapping[str, str | Path] | None = None) -> dict:  # fmt: skip
     """Held-out metrics of reward checkpoints on the encoder's output, with counterfactuals to rank.
 
@@ -338,7 +349,7 @@ def score_rewards(encoder_dir: str | Path, rewards: Mapping[str, str | Path], pa
         rewards: ``{name: reward checkpoint folder}``.
         pairs: ``(root, sequence)`` generated sequences to score on (they need ground truth).
         store_dir: where the held-out candidates' labels are written.
-        preset: reward preset.
+        preset: reward preset (a name or a :class:`~creste_lab.presets.PresetConfig`).
         every: a window starts at every ``every``-th frame.
         seed: seed of the candidates.
         teachers: reward checkpoints on the ground-truth BEV, scored on the same windows' ground truth
@@ -347,6 +358,7 @@ def score_rewards(encoder_dir: str | Path, rewards: Mapping[str, str | Path], pa
     Returns:
         ``{f"heldout_{name}": metrics}``.
     """
+    from creste_lab.presets import preset_config
     from creste_lab.reward.active import annotate_windows
     from creste_lab.reward.annotations import AnnotationStore
     from creste_lab.reward.annotator import WorldAnnotator
@@ -354,9 +366,10 @@ def score_rewards(encoder_dir: str | Path, rewards: Mapping[str, str | Path], pa
     from creste_lab.reward.evaluate import cost_ranking, evaluate_reward
     from creste_lab.reward.train import load_checkpoint, predict_reward
 
-    cfg = get_reward_preset(preset)
-    test, worlds = _encoder_demos(CrestePipeline.from_exports(encoder_dir, None, RuntimeConfig(precision="fp32")), pairs, preset,
-                                  every, require_ground_truth="score_rewards")  # fmt: skip
+    tree = preset_config(preset)
+    cfg = get_reward_preset(tree)
+    pipe = CrestePipeline.from_exports(encoder_dir, None, RuntimeConfig(precision="fp32"))
+    test, worlds = _encoder_demos(pipe, pairs, tree, every, require_ground_truth="score_rewards")
     store = AnnotationStore(store_dir)
     annotate_windows(test, np.arange(len(test)), cfg, store, np.random.default_rng([seed, 99]),
                      annotator=WorldAnnotator(worlds.__getitem__, cfg.annotator))  # fmt: skip

@@ -27,7 +27,7 @@ import tempfile
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import cast
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -46,6 +46,9 @@ from creste_lab.sim.render import CameraRender, LidarRender, render_camera, rend
 from creste_lab.sim.scene import World
 from creste_lab.sim.world import build_world
 from creste_lab.types import Calibration, GpsFix, SensorFrame, Trajectory
+
+if TYPE_CHECKING:  # for annotations only: presets.py pulls in every stage's config (and torch)
+    from creste_lab.presets import PresetConfig
 
 __all__ = ["GENERATOR_VERSION", "GenerateSpec", "SimulatedDrive", "plan_drive", "rig_at", "rig_calibration", "render_frame", "render_sensors", "simulated_gps", "live_frames", "generate_sequence", "verify_manifest", "compare_regenerated", "VerifyReport", "file_sha256"]
 
@@ -173,9 +176,16 @@ def spec_area(spec: GenerateSpec) -> AreaSpec:
     return replace(area, style=randomised_style(spec.style_seed))
 
 
-def plan_drive(spec: GenerateSpec, world: World | None = None) -> SimulatedDrive:
-    """Build the world, sample a route, plan the expert path and time it (no rendering)."""
-    cfg = get_preset(spec.preset)
+def plan_drive(spec: GenerateSpec, world: World | None = None, *,
+               config: PipelineConfig | None = None) -> SimulatedDrive:  # fmt: skip
+    """Build the world, sample a route, plan the expert path and time it (no rendering).
+
+    ``config`` is the pipeline whose sensors and simulator settings are used (default: ``spec.preset``'s); it must be
+    called ``spec.preset`` (the name the spec records).
+    """
+    cfg = get_preset(spec.preset) if config is None else config
+    if cfg.name != spec.preset:
+        raise ValueError(f"plan_drive: the pipeline config is preset {cfg.name!r} but the spec names {spec.preset!r}")
     if world is None:
         world = build_world(spec_area(spec), resolution_m=cfg.sim.world_resolution_m, seed=spec.seed)
     rng = _rng(spec.seed, 0, _ROUTE)
@@ -433,15 +443,20 @@ def verify_manifest(root: str | Path, *, progress: bool = False) -> VerifyReport
         return compare_regenerated(root, tmp)
 
 
-def live_frames(area: str = "kamppi", *, preset: str = "lab", seed: int = 0, num_frames: int = 80,
+def live_frames(area: str = "kamppi", *, preset: str | PresetConfig = "lab", seed: int = 0, num_frames: int = 80,
                 sequence: str = "live") -> Iterator[SensorFrame]:  # fmt: skip
     """Frames rendered on the fly from the embedded world (the generator's drive, nothing written): a frame source
     for :func:`creste_lab.runtime.runner.run_stream` like :func:`~creste_lab.runtime.sources.coda_frames`.
 
-    Frame ``k`` equals frame ``k`` of ``creste-lab sim generate`` with the same arguments, before the
-    image's JPEG encoding (``--image-format png`` gives the identical image on disk).
+    ``preset`` is a name or a :class:`~creste_lab.presets.PresetConfig` (its ``pipeline``'s camera, LiDAR, rig and
+    simulator are rendered). Frame ``k`` equals frame ``k`` of ``creste-lab sim generate`` with the same arguments,
+    before the image's JPEG encoding (``--image-format png`` gives the identical image on disk).
     """
-    drive = plan_drive(GenerateSpec(preset=preset, area=area, seed=seed, num_frames=num_frames, sequence=sequence))
+    from creste_lab.presets import preset_config
+
+    pipeline = preset_config(preset).pipeline
+    spec = GenerateSpec(preset=pipeline.name, area=area, seed=seed, num_frames=num_frames, sequence=sequence)
+    drive = plan_drive(spec, config=pipeline)
     calib = drive.calibration()
     gps = simulated_gps(drive)
     for k in range(num_frames):

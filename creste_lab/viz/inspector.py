@@ -40,7 +40,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from creste_lab.config import get_preset
 from creste_lab.data.coda import CodaDataset
 from creste_lab.data.groundtruth import bev_layer, has_ground_truth, load_ground_truth
 from creste_lab.data.samples import OUTPUTS_ROOT, is_sample_root
@@ -52,6 +51,8 @@ from creste_lab.viz.scene import add_camera, add_lidar, add_path, height_colors,
 
 if TYPE_CHECKING:  # for annotations only; viser is imported when the server starts
     from viser import GuiCheckboxHandle, GuiHtmlHandle
+
+    from creste_lab.presets import PresetConfig
 
 __all__ = ["Inspector", "default_store_root", "add_bev_image", "BevProvider", "BevLayer", "chase_camera"]
 
@@ -126,7 +127,8 @@ class Inspector:
         sequence: sequence name (default: the first).
         store_root: annotation store folder (default :func:`default_store_root`: ``{data_root}/counterfactuals``,
             or ``creste_lab_outputs/view/counterfactuals`` for the bundled sample, which is never written into).
-        preset: BEV preset (default: the sequence's ``meta`` preset, else ``lab``).
+        preset: BEV preset, a name or a :class:`~creste_lab.presets.PresetConfig` (default: the sequence's ``meta``
+            preset, else ``lab``); the retrain hook trains with its reward settings.
         port: TCP port on 127.0.0.1 (0 = any free port).
         layers: BEV layers, name → :class:`~creste_lab.viz.layers.BevLayer` or plain provider, shown above the
             true terrain. ``None`` (default): the layers of the shipped weights (module docstring).
@@ -143,9 +145,11 @@ class Inspector:
     """
 
     def __init__(self, data_root: str | Path, sequence: str | None = None, *, store_root: str | Path | None = None,
-                 preset: str | None = None, port: int = 0, layers: dict[str, BevProvider | BevLayer] | None = None,
+                 preset: str | PresetConfig | None = None, port: int = 0,
+                 layers: dict[str, BevProvider | BevLayer] | None = None,
                  retrain: Callable | bool | None = None, annotator: str = "human", horizon: int = 50,
                  encoder_dir: str | Path | None = None, reward_dir: str | Path | None = None, background: bool = True) -> None:  # fmt: skip
+        from creste_lab.presets import preset_config
         from creste_lab.reward.annotations import AnnotationStore
 
         t_open = time.perf_counter()
@@ -159,7 +163,9 @@ class Inspector:
             raise ValueError(f"sequence {self.sequence!r} not in {self.root}; have {seqs}")
         self.frames = self.ds.frames(self.sequence)
         meta = self.ds.meta(self.sequence)
-        self.cfg = get_preset(preset or meta.get("preset", "lab"))
+        self.tree = preset_config(preset or meta.get("preset", "lab"))
+        """The preset's configuration tree (:attr:`cfg` is its ``pipeline``)."""
+        self.cfg = self.tree.pipeline
         self.grid = self.cfg.bev.grid
         self.traj = self.ds.poses(self.sequence)
         self.horizon = horizon
@@ -176,7 +182,8 @@ class Inspector:
         self.learned_note = ""
         """Why the default learned layers are not shown ('' when they are, or when layers were given)."""
         if layers is None:
-            self.learned, why = learned_maps_or_reason(self.ds, self.sequence, self.cfg.name, encoder_dir=encoder_dir, reward_dir=reward_dir)
+            self.learned, why = learned_maps_or_reason(self.ds, self.sequence, self.tree, encoder_dir=encoder_dir,
+                                                       reward_dir=reward_dir)  # fmt: skip
             if self.learned is not None:
                 self.layers.update(self.learned.layers())
             else:
@@ -618,9 +625,9 @@ class Inspector:
 
             if "fn" not in made:
                 if lm is None:
-                    made["fn"] = make_retrain(self.root, self.sequence, preset=self.cfg.name)
+                    made["fn"] = make_retrain(self.root, self.sequence, preset=self.tree)
                 else:
-                    made["fn"] = make_retrain(self.root, self.sequence, preset=self.cfg.name, init=lm.reward_model,
+                    made["fn"] = make_retrain(self.root, self.sequence, preset=self.tree, init=lm.reward_model,
                                               features=lambda w: lm.maps(int(w.frame)).reward_input,
                                               frame_features=lambda f: lm.maps(f).reward_input)  # fmt: skip
             ready = None if lm is None else lm.cached

@@ -49,6 +49,7 @@ from creste_lab.viz.mpl import TERRAIN_RGB
 if TYPE_CHECKING:  # for annotations only; torch and the reward code are imported on first use
     import torch
 
+    from creste_lab.presets import PresetConfig
     from creste_lab.reward.msfcn import MultiScaleFCN
 
 __all__ = ["BevProvider", "BevLayer", "colorbar_html", "class_legend_html", "colormap_rgb", "FrameMaps", "LearnedMaps",
@@ -420,13 +421,18 @@ def _with_alpha(rgb: np.ndarray, opaque: np.ndarray) -> np.ndarray:
     return np.concatenate([rgb, np.where(opaque, 255, 0).astype(np.uint8)[..., None]], -1)
 
 
-def learned_maps_or_reason(dataset, sequence: str, preset: str, *, encoder_dir: str | Path | None = None,
+def learned_maps_or_reason(dataset, sequence: str, preset: str | PresetConfig, *, encoder_dir: str | Path | None = None,
                            reward_dir: str | Path | None = None) -> tuple[LearnedMaps | None, str]:  # fmt: skip
-    """:class:`LearnedMaps` for a sequence, or ``(None, why not)`` (weights missing or modified, another preset)."""
+    """:class:`LearnedMaps` for a sequence, or ``(None, why not)`` (weights missing or modified, another preset).
+
+    ``preset`` is the sequence's preset: its name or its :class:`~creste_lab.presets.PresetConfig` (only the name is
+    compared with the one the encoder export records).
+    """
+    name = preset if isinstance(preset, str) else preset.name
     try:
         lm = LearnedMaps(dataset, sequence, encoder_dir=encoder_dir, reward_dir=reward_dir)
-        if lm.preset != preset:
-            return None, f"the weights are for the {lm.preset!r} preset and this sequence is {preset!r}"
+        if lm.preset != name:
+            return None, f"the weights are for the {lm.preset!r} preset and this sequence is {name!r}"
         return lm, ""
     except (FileNotFoundError, ValueError, KeyError) as e:
         return None, str(e)

@@ -22,12 +22,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from creste_lab.config import get_preset
 from creste_lab.data.coda import CodaDataset
 from creste_lab.geometry import BevGrid
 from creste_lab.reward.demos import DemoSet, sequence_demo_set
 
 if TYPE_CHECKING:  # for annotations only; the training code is imported on the first retrain
+    from creste_lab.presets import PresetConfig
     from creste_lab.reward.annotations import AnnotationStore
     from creste_lab.reward.msfcn import MultiScaleFCN
     from creste_lab.viz.layers import BevProvider
@@ -50,8 +50,8 @@ def reward_rgb(reward: np.ndarray, valid: np.ndarray | None = None) -> np.ndarra
     return rgb
 
 
-def make_retrain(root: str | Path, sequence: str, *, preset: str = "lab", epochs: int | None = None, seed: int = 0,
-                 every: int = 5, name: str = "reward (retrained)", features: Callable | None = None,
+def make_retrain(root: str | Path, sequence: str, *, preset: str | PresetConfig = "lab", epochs: int | None = None,
+                 seed: int = 0, every: int = 5, name: str = "reward (retrained)", features: Callable | None = None,
                  frame_features: Callable[[int], torch.Tensor] | None = None,
                  init: Callable[[], MultiScaleFCN] | None = None,
                  ) -> Callable[[AnnotationStore], dict[str, BevProvider]]:  # fmt: skip
@@ -65,7 +65,8 @@ def make_retrain(root: str | Path, sequence: str, *, preset: str = "lab", epochs
     Args:
         root: a generated CODa-layout folder (with ``sim_gt``: the expert windows and their costs).
         sequence: the sequence.
-        preset: reward preset.
+        preset: reward preset, a name or a :class:`~creste_lab.presets.PresetConfig` (its reward branch and its
+            pipeline's reward grid).
         epochs: training epochs (default: the preset's).
         seed: initialisation and shuffling seed (the same for every call, so two calls differ only by the store).
         every: a window starts at every ``every``-th frame.
@@ -79,21 +80,23 @@ def make_retrain(root: str | Path, sequence: str, *, preset: str = "lab", epochs
         ``retrain(store) -> {name: provider}``, the provider a :class:`RetrainedRewardLayer` (its ``model`` is the
         trained network).
     """
+    from creste_lab.presets import preset_config
     from creste_lab.reward.active import counterfactual_inputs
     from creste_lab.reward.config import get_reward_preset, reward_grid
     from creste_lab.reward.train import train_reward_model
 
     if (features is None) != (frame_features is None):
         raise ValueError("make_retrain: give features and frame_features together (training and display inputs)")
-    cfg = get_reward_preset(preset)
-    spec = reward_grid(get_preset(preset).bev)
+    tree = preset_config(preset)
+    cfg = get_reward_preset(tree)
+    spec = reward_grid(tree.pipeline.bev)
     every_frames = range(0, len(CodaDataset(root).poses(sequence).T_world_body), every)
     demo_sets: dict[tuple[int, ...], DemoSet] = {}  # the last window set built
 
     def windows(frames: tuple[int, ...]) -> DemoSet:
         if frames not in demo_sets:
             demo_sets.clear()
-            demo_sets[frames] = sequence_demo_set(root, sequence, preset=preset, frames=frames, features=features)
+            demo_sets[frames] = sequence_demo_set(root, sequence, preset=tree, frames=frames, features=features)
         return demo_sets[frames]
 
     @functools.cache
