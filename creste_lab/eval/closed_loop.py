@@ -6,18 +6,21 @@ camera and the LiDAR of the embedded world at the robot's true pose (moving agen
 :class:`~creste_lab.runtime.pipeline.CrestePipeline`'s stages (contract check → encoder → reward → cost
 → LiDAR obstacles) and keeps the cost map; in the ticks between, the last map is re-expressed in the
 robot's current ego frame (ego-motion compensation, nearest cell; cells it never saw read as
-unknown, cost 1). Perception at 2 Hz (``period_ticks = 5`` at 10 Hz control) is what a CPU affords;
-the arcs are still re-planned every tick.
+unknown, cost 1). Every perception is fused into the pipeline's map memory
+(``RuntimeConfig.memory_blend``, :class:`~creste_lab.planning.memory.CostMapMemory`; on by default), so the
+ground beside the robot, seen when it was ahead, stays known; without it, every turning arc leaves the camera's
+narrow field of view within a metre or two. Perception at 2 Hz (``period_ticks = 5`` at 10 Hz control) is what a
+CPU affords; the arcs are still re-planned every tick.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from creste_lab.planning.memory import warp_ego
 from creste_lab.planning.navigator import CostMap, CostSource
 from creste_lab.runtime.pipeline import CrestePipeline
 from creste_lab.types import SensorFrame
@@ -32,6 +35,8 @@ __all__ = ["SensorLoopCost", "warp_cost_map"]
 def warp_cost_map(cm: CostMap, pose_then: np.ndarray, pose_now: np.ndarray) -> CostMap:
     """Re-express a cost map seen at world pose ``(x, y, yaw)`` ``pose_then`` in the ego frame at ``pose_now``.
 
+    Nearest cell (:func:`~creste_lab.planning.memory.warp_ego`); cells never seen read 1 and are not lethal.
+
     Example:
         >>> from creste_lab.geometry import BevGrid
         >>> g = BevGrid.centred(4, 4, 1.0)
@@ -41,21 +46,8 @@ def warp_cost_map(cm: CostMap, pose_then: np.ndarray, pose_now: np.ndarray) -> C
         (0.5, 1.0)
     """
     g = cm.grid
-    xy = g.cell_centres().reshape(-1, 2)
-    x1, y1, t1 = (float(v) for v in pose_now)
-    x0, y0, t0 = (float(v) for v in pose_then)
-    c1, s1 = math.cos(t1), math.sin(t1)
-    wx, wy = x1 + c1 * xy[:, 0] - s1 * xy[:, 1], y1 + s1 * xy[:, 0] + c1 * xy[:, 1]
-    c0, s0 = math.cos(t0), math.sin(t0)
-    dx, dy = wx - x0, wy - y0
-    old = np.stack([c0 * dx + s0 * dy, -s0 * dx + c0 * dy], 1)
-    ij, inside = g.world_to_index(old)
-    cost = np.ones(len(xy), np.float32)
-    lethal = np.zeros(len(xy), bool)
-    ij = ij[inside]
-    cost[inside] = cm.cost[ij[:, 0], ij[:, 1]]
-    lethal[inside] = cm.lethal[ij[:, 0], ij[:, 1]]
-    return CostMap(cost.reshape(g.shape), lethal.reshape(g.shape), g)
+    cost = warp_ego(np.asarray(cm.cost, np.float32), g, pose_then, pose_now, 1.0).astype(np.float32)
+    return CostMap(cost, warp_ego(cm.lethal, g, pose_then, pose_now, False).astype(bool), g)
 
 
 @dataclass(eq=False)
@@ -91,6 +83,7 @@ class SensorLoopCost:
 
         self.grid = self.pipeline.spec.grid
         self.calib = rig_calibration(self.pipeline.pipeline)
+        self.pipeline.reset_memory()  # the pipeline's map memory (RuntimeConfig.memory_blend) starts empty
 
     def perceive(self, t_s: float, pose: np.ndarray) -> CostMap:
         """Render at ``pose`` and run the chain's perception stages; returns the cost map."""
@@ -112,7 +105,7 @@ class SensorLoopCost:
         pose = np.array([frame.x_m, frame.y_m, frame.yaw_rad])
         jumped = self._last is not None and float(np.hypot(*(pose[:2] - self._last[1][:2]))) > self.reperceive_jump_m
         if self._last is None or jumped or self._calls % self.period_ticks == 0:
-            self._last = (self.perceive(frame.t_s, pose), pose)
+            self._last = (self.pipeline.fuse(self.perceive(frame.t_s, pose), pose), pose)
             out = self._last[0]
         else:
             out = warp_cost_map(self._last[0], self._last[1], pose)

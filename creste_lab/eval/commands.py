@@ -185,6 +185,9 @@ class SensorChain:
     precision: str = "auto"
     """The runtime's precision (``RuntimeConfig.precision``; ``"auto"`` times fp32 and bf16 on this CPU and keeps
     the faster)."""
+    memory_blend: float | None = 0.5
+    """The weight of the newest perception in the chain's map memory (``RuntimeConfig.memory_blend``); ``None``: plan
+    on the latest perception alone."""
 
     def source(self, world: World, grid: BevGrid, agents: AgentObstacles, sensor: SensorGeometryConfig) -> CostSource:
         """A fresh :class:`~creste_lab.eval.closed_loop.SensorLoopCost` with the shared LiDAR check's lethal mask."""
@@ -192,7 +195,7 @@ class SensorChain:
         from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
 
         pipe = CrestePipeline.from_exports(Path(self.encoder_dir), Path(self.reward_dir),
-                                           RuntimeConfig(precision=self.precision))
+                                           RuntimeConfig(precision=self.precision, memory_blend=self.memory_blend))
         return SensorLoopCost(pipe, world, agents.agent_set, period_ticks=self.period_ticks, seed=sensor.seed,
                               obstacles=LidarGeometryCost(world, grid, agents, sensor))  # fmt: skip
 
@@ -532,6 +535,7 @@ def evaluate(
     shipped_rewards: bool = True,
     runtime_encoder: Path | None = None,
     runtime_reward: Path | None = None,
+    runtime_memory_blend: float | None = 0.5,
     figures: bool = True,
     replays: bool = True,
 ) -> EvaluationResult:
@@ -571,6 +575,8 @@ def evaluate(
         runtime_encoder: Exported encoder folder of ``creste_sensors`` (default: the shipped lab encoder).
         runtime_reward: Exported runtime reward folder of ``creste_sensors`` (default: the shipped lab reward,
             trained on that encoder's features).
+        runtime_memory_blend: ``creste_sensors`` fuses its perceptions over odometry with this weight on the newest
+            (`creste_lab.planning.memory.CostMapMemory`); None: it plans on the latest perception alone.
         figures: Write a map figure per mission.
         replays: Write a replay record per run.
 
@@ -592,7 +598,7 @@ def evaluate(
         from creste_lab.runtime.weights import lab_weights
 
         chain = SensorChain(Path(runtime_encoder or lab_weights("encoder")),
-                            Path(runtime_reward or lab_weights("reward")))  # fmt: skip
+                            Path(runtime_reward or lab_weights("reward")), memory_blend=runtime_memory_blend)  # fmt: skip
         models["creste_sensors"] = chain
         log.info("evaluate: encoder in the loop: %s, %s", chain.encoder_dir, chain.reward_dir)
     if shipped_rewards and tree.name == "lab" and reward_loader == "creste_lab.eval.learned:load_reward_model":

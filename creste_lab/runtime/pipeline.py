@@ -45,6 +45,7 @@ import torch
 
 from creste_lab.config import PipelineConfig
 from creste_lab.geometry import BevGrid
+from creste_lab.planning.memory import CostMapMemory
 from creste_lab.planning.navigator import (
     CostMap,
     NavCommand,
@@ -62,12 +63,25 @@ OBSTACLE_MIN_M = 0.25
 The embedded world's operator treats columns above the same height as lethal (its ``OBSTACLE_HEIGHT_M``; a test keeps
 the two equal); set :attr:`RuntimeConfig.obstacle_min_m` for your robot."""
 
-__all__ = ["OBSTACLE_MIN_M", "RuntimeConfig", "FrameResult", "CrestePipeline", "lidar_obstacles", "non_finite_reason", "STAGES"]
+__all__ = ["OBSTACLE_MIN_M", "RuntimeConfig", "FrameResult", "CrestePipeline", "frame_pose", "lidar_obstacles", "non_finite_reason",
+           "STAGES"]
 
 log = logging.getLogger(__name__)
 
 STAGES = ("preprocess", "perception", "reward", "cost", "plan")
 """The timed stages of one frame, in order."""
+
+
+def frame_pose(T_world_lidar: np.ndarray) -> np.ndarray:
+    """(3,) ``(x, y, yaw)`` of a frame's 4×4 LiDAR pose in the world (the ego grid's origin and heading).
+
+    Example:
+        >>> T = np.eye(4); T[:2, 3] = [2.0, -1.0]; T[:2, :2] = [[0.0, -1.0], [1.0, 0.0]]
+        >>> frame_pose(T).round(4).tolist()
+        [2.0, -1.0, 1.5708]
+    """
+    T = np.asarray(T_world_lidar, np.float64)
+    return np.array([T[0, 3], T[1, 3], float(np.arctan2(T[1, 0], T[0, 0]))])
 
 
 @dataclass(frozen=True)
@@ -93,12 +107,19 @@ class RuntimeConfig:
     """LiDAR points higher than this above the ground plane are obstacles (:data:`OBSTACLE_MIN_M`)."""
     obstacle_max_m: float = 1.5
     """…up to this height (overhangs above the robot are not)."""
+    memory_blend: float | None = 0.5
+    """Fuse each frame's cost map with the earlier ones over the frames' poses
+    (:class:`~creste_lab.planning.memory.CostMapMemory`, this weight on the newest), so ground that left the
+    camera's field of view, e.g. beside the robot, stays known, as the paper's deployed planner accumulates its
+    maps; ``None``: plan on each frame's own map (cells outside its field of view unknown)."""
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
             raise ValueError(f"RuntimeConfig.precision must be one of {list(PRECISIONS)}, got {self.precision!r}")
         if not (self.device == "cpu" or self.device.startswith("cuda")):
             raise ValueError(f"RuntimeConfig.device must be 'cpu' or 'cuda[:N]', got {self.device!r}")
+        if self.memory_blend is not None and not 0 < self.memory_blend <= 1:
+            raise ValueError(f"RuntimeConfig.memory_blend must be None or in (0, 1], got {self.memory_blend}")
         if not 0 < self.max_cost <= 1:
             raise ValueError(f"RuntimeConfig.max_cost must be in (0, 1], got {self.max_cost}")
         if not 0 <= self.obstacle_min_m < self.obstacle_max_m:
@@ -216,6 +237,9 @@ class CrestePipeline:
         self.reward_net = None if reward is None else reward.eval().to(self.device)
         self.fov = self.spec.fov_mask()
         self.arcs = make_arcs(navigator.arcs)
+        self.memory = None if config.memory_blend is None else CostMapMemory(config.memory_blend)
+        """The cost-map memory :meth:`step` fuses into (``None`` without ``memory_blend``)."""
+        self._memory_sequence: str | None = None
         cam = pipeline.camera
         self._rgb = torch.zeros(1, 3, cam.height_px, cam.width_px, device=self.device)
         self._depth = torch.zeros(1, 1, cam.height_px, cam.width_px, device=self.device)
@@ -364,6 +388,18 @@ class CrestePipeline:
                                  self.config.obstacle_min_m, self.config.obstacle_max_m)  # fmt: skip
         return CostMap(cost, lethal, self.spec.grid)
 
+    def fuse(self, cost_map: CostMap, pose: np.ndarray) -> CostMap:
+        """``cost_map`` (seen at world pose ``(x, y, yaw)``) fused into :attr:`memory`; itself without a memory."""
+        if self.memory is None:
+            return cost_map
+        return self.memory.update(cost_map, pose, known=self.fov)
+
+    def reset_memory(self) -> None:
+        """Forget the remembered cost maps (a new drive; :meth:`step` does it when the sequence changes)."""
+        if self.memory is not None:
+            self.memory.reset()
+        self._memory_sequence = None
+
     def plan(self, cost_map: CostMap, carrot_xy: np.ndarray, v_now: float, goal_distance_m: float | None = None) -> NavCommand:
         """The arc and the speed."""
         return plan_step(cost_map, carrot_xy, v_now, goal_distance_m=goal_distance_m, arcs=self.arcs, config=self.navigator)
@@ -401,6 +437,10 @@ class CrestePipeline:
         t0 = time.perf_counter()
         fault = non_finite_reason(r)
         if fault is None:
+            if self._memory_sequence != frame.sequence:
+                self.reset_memory()
+                self._memory_sequence = frame.sequence
+            cm = self.fuse(cm, frame_pose(frame.T_world_lidar))
             cmd = self.plan(cm, carrot, max(float(v_now), 0.0), goal_distance_m)
         else:
             log.warning("%s/%s: %s; stop command", frame.sequence, frame.frame, fault)

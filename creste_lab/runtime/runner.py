@@ -3,7 +3,8 @@
 :func:`run_stream` takes frames one at a time from any source (:mod:`creste_lab.runtime.sources`,
 :mod:`creste_lab.runtime.bag`), runs the chain, and writes
 
-- ``frames/{sequence}/{frame:06d}.npz`` per frame: ``cost``, ``lethal``, ``reward`` (reward grid),
+- ``frames/{sequence}/{frame:06d}.npz`` per frame: ``cost`` (fused with the earlier frames' maps when the pipeline
+  has a map memory, ``RuntimeConfig.memory_blend``), ``lethal``, ``reward`` (the frame's own; reward grid),
   ``arc_index`` (−1 when none), ``curvature_m_inv``, ``v_mps``, ``omega_rps``, ``mode``, ``carrot_xy``,
   ``timestamp_s`` — each written atomically (a temp file renamed), so a crash never leaves a partial file;
 - ``commands.csv``: one row per processed frame with the command and every stage's latency;
@@ -196,6 +197,7 @@ def run_stream(
     rows: list[dict[str, float]] = []
     csv_rows: list[dict] = []
     prev: SensorFrame | None = None
+    pipeline.reset_memory()  # a run starts with an empty map memory
 
     def skip(item: Skipped | SensorFrame, reason: str) -> None:
         rep.skipped.append({"sequence": item.sequence, "frame": int(item.frame), "reason": reason})

@@ -18,6 +18,7 @@ from creste_lab.encoder.export import load_exported
 from creste_lab.encoder.model import feature_p2p
 from creste_lab.encoder.targets import sparse_depth_image
 from creste_lab.eval.closed_loop import warp_cost_map
+from creste_lab.planning.memory import CostMapMemory
 from creste_lab.planning.navigator import plan_step, reward_to_cost
 from creste_lab.reward.bev_inputs import reward_input_from_bev
 from creste_lab.reward.config import reward_grid
@@ -33,6 +34,7 @@ from creste_lab.runtime import (
 )
 from creste_lab.runtime.bag import BagError, bag_frames, write_bag
 from creste_lab.runtime.contract import check_frame
+from creste_lab.runtime.pipeline import frame_pose
 from creste_lab.types import Calibration, SensorFrame
 
 FRAMES = [0, 1, 2, 3]
@@ -64,6 +66,7 @@ def test_runner_equals_library_step_by_step(exports, pipe, frames, tmp_path):
     assert rep.processed == len(FRAMES) and not rep.skipped
     outs = _outputs(tmp_path)
     prev = None
+    memory = CostMapMemory(pipe.config.memory_blend) if pipe.config.memory_blend is not None else None
     for fr in frames:
         rgb = torch.from_numpy(fr.image_rgb).permute(2, 0, 1)[None].float() / 255.0
         depth = torch.from_numpy(sparse_depth_image(fr))[None, None]
@@ -72,13 +75,16 @@ def test_runner_equals_library_step_by_step(exports, pipe, frames, tmp_path):
             y = enc(rgb, depth, p2p).y_bev
             r = rew(reward_input_from_bev(y, spec)).reshape(spec.grid.shape).numpy()
         cost = reward_to_cost(r, spec.fov_mask())
+        cm = pipe.cost(r, fr)
+        if memory is not None:  # the runner plans on the map fused with the earlier frames'
+            cm = memory.update(cm, frame_pose(fr.T_world_lidar), known=spec.fov_mask())
+            cost = cm.cost
         o = outs[fr.frame]
         assert np.std(cost) > 1e-3  # a non-trivial map is compared
         np.testing.assert_allclose(o["cost"], cost, rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(o["reward"], r, rtol=1e-5, atol=1e-6)
         carrot, _ = guide.carrot(fr.T_world_lidar)
         v = 0.0 if prev is None else float(np.linalg.norm(fr.T_world_lidar[:2, 3] - prev.T_world_lidar[:2, 3]) / (fr.timestamp_s - prev.timestamp_s))
-        cm = pipe.cost(r, fr)
         cmd = plan_step(cm, carrot, v, arcs=pipe.arcs, config=pipe.navigator)
         assert int(o["arc_index"]) == (-1 if cmd.arc_index is None else cmd.arc_index)
         assert math.isclose(float(o["v_mps"]), cmd.v_mps, abs_tol=1e-12)
@@ -89,8 +95,9 @@ def test_runner_equals_library_step_by_step(exports, pipe, frames, tmp_path):
 
 
 @pytest.mark.parametrize("ros", ["ros2", "ros1"])
-def test_bag_replays_through_runner(pipe, frames, tmp_path, ros):
+def test_bag_replays_through_runner(pipe, frames, tmp_path, ros, monkeypatch):
     """A bag written from the sample replays: same cost maps as the folder, the dropped sweep skipped."""
+    monkeypatch.setattr(pipe, "memory", None)  # each frame's own map: the skipped sweep must not change the others
     bag = tmp_path / ("s.bag" if ros == "ros1" else "s_bag")
     write_bag(frames, bag, ros=ros, drop_lidar=[2])
     items = list(bag_frames(bag, sequence=SAMPLE_SEQUENCE))
@@ -253,7 +260,7 @@ def test_warp_cost_map_round_trip():
     np.testing.assert_array_equal(back.cost[seen], cm.cost[seen])
 
 
-def test_sensor_loop_cost_takes_the_lethal_mask_from_shared_obstacles(pipe):
+def test_sensor_loop_cost_takes_the_lethal_mask_from_shared_obstacles(pipe, monkeypatch):
     """With ``obstacles`` the lethal mask is the shared check's on every tick; the cost stays the chain's."""
     from creste_lab.eval.closed_loop import SensorLoopCost
     from creste_lab.eval.costs import SimFrame
@@ -272,6 +279,7 @@ def test_sensor_loop_cost_takes_the_lethal_mask_from_shared_obstacles(pipe):
         return CostMap(np.zeros(g.shape, np.float32), shared_lethal, g)
 
     frames = [SimFrame(0.1 * k, 0.0, 0.0, 0.0) for k in range(3)]  # standing still: the warp is the identity
+    monkeypatch.setattr(pipe, "memory", None)  # the chain's own map each time (no map memory)
     for obstacles in (None, shared):
         src = SensorLoopCost(pipe, None, None, period_ticks=5, obstacles=obstacles)
         src.perceive = lambda t_s, pose: chain  # no rendering: the chain's cost map is fixed
@@ -280,6 +288,34 @@ def test_sensor_loop_cost_takes_the_lethal_mask_from_shared_obstacles(pipe):
             np.testing.assert_array_equal(cm.cost, chain.cost)
             np.testing.assert_array_equal(cm.lethal, chain.lethal if obstacles is None else shared_lethal)
     assert calls == [f.t_s for f in frames]  # the shared check runs every tick, between perceptions too
+
+
+def test_sensor_loop_cost_remembers_what_left_the_field_of_view(pipe, monkeypatch):
+    """With the chain's map memory (the default) a cell seen ahead stays known after the robot turned away from it;
+    without it the same cell reads as unknown (cost 1)."""
+    from creste_lab.eval.closed_loop import SensorLoopCost
+    from creste_lab.eval.costs import SimFrame
+    from creste_lab.planning.memory import CostMapMemory
+    from creste_lab.planning.navigator import CostMap
+
+    g = pipe.spec.grid
+    chain = CostMap(np.where(pipe.fov, 0.2, 1.0).astype(np.float32), np.zeros(g.shape, bool), g)
+    ahead = g.world_to_index(np.array([[3.0, 0.0]]))[0][0]  # 3 m straight ahead at the start: in view
+    assert pipe.fov[ahead[0], ahead[1]]
+    yaw = math.radians(80)  # turned 80° left on the spot: the cell is now on the right, out of view
+    (r, c), = g.world_to_index(np.array([[3.0 * math.cos(-yaw), 3.0 * math.sin(-yaw)]]))[0]
+    assert not pipe.fov[r, c]
+    for memory, expect in ((CostMapMemory(0.5), 0.2), (None, 1.0)):
+        monkeypatch.setattr(pipe, "memory", memory)
+        src = SensorLoopCost(pipe, None, None, period_ticks=1)
+        src.perceive = lambda t_s, pose: chain
+        src(SimFrame(0.0, 0.0, 0.0, 0.0))
+        assert src(SimFrame(0.5, 0.0, 0.0, yaw)).cost[r, c] == pytest.approx(expect)
+
+
+def test_runtime_config_memory_blend_is_checked():
+    with pytest.raises(ValueError, match="memory_blend"):
+        RuntimeConfig(memory_blend=1.5)
 
 
 def test_live_source_matches_the_generator():

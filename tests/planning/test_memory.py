@@ -1,0 +1,92 @@
+"""The cost-map memory: fusion rules cell by cell, what it forgets, and the warp it rests on."""
+
+import math
+
+import numpy as np
+import pytest
+
+from creste_lab.geometry import BevGrid
+from creste_lab.planning.memory import CostMapMemory, warp_ego
+from creste_lab.planning.navigator import CostMap
+
+G = BevGrid.centred(8, 8, 0.5)
+
+
+def _cm(cost, lethal=None):
+    return CostMap(np.asarray(cost, np.float32), np.zeros(G.shape, bool) if lethal is None else lethal, G)
+
+
+def test_fusion_rules_by_cell():
+    """Both known: blend; only new: new; only remembered: remembered; neither: 1 (standing still)."""
+    mem = CostMapMemory(blend=0.25)
+    k1 = np.zeros(G.shape, bool)
+    k1[:, :4] = True
+    k2 = np.zeros(G.shape, bool)
+    k2[:4, :] = True
+    mem.update(_cm(np.full(G.shape, 0.8)), np.zeros(3), known=k1)
+    out = mem.update(_cm(np.full(G.shape, 0.4)), np.zeros(3), known=k2)
+    both, new_only, old_only, none = k1 & k2, k2 & ~k1, k1 & ~k2, ~k1 & ~k2
+    np.testing.assert_allclose(out.cost[both], 0.25 * 0.4 + 0.75 * 0.8, atol=1e-6)
+    np.testing.assert_allclose(out.cost[new_only], 0.4)
+    np.testing.assert_allclose(out.cost[old_only], 0.8)
+    np.testing.assert_array_equal(out.cost[none], 1.0)
+    np.testing.assert_array_equal(mem.known, k1 | k2)
+
+
+def test_a_cell_that_left_the_view_is_carried_along_by_the_motion():
+    """A cell seen 2 m ahead is, after driving 1 m, the cell 1 m ahead, although the new frame sees nothing."""
+    mem = CostMapMemory()
+    seen = np.zeros(G.shape, bool)
+    r, c = G.world_to_index(np.array([[1.75, 0.25]]))[0][0]
+    seen[r, c] = True
+    mem.update(_cm(np.where(seen, 0.1, 1.0)), np.array([5.0, 5.0, math.pi / 2]), known=seen)
+    out = mem.update(_cm(np.ones(G.shape)), np.array([5.0, 6.0, math.pi / 2]), known=np.zeros(G.shape, bool))
+    r2, c2 = G.world_to_index(np.array([[0.75, 0.25]]))[0][0]
+    assert out.cost[r2, c2] == pytest.approx(0.1)
+    assert int(mem.known.sum()) == 1
+    between = mem.at(np.array([5.0, 6.5, math.pi / 2]))  # between perceptions: warped, still known
+    r3, c3 = G.world_to_index(np.array([[0.25, 0.25]]))[0][0]
+    assert between.cost[r3, c3] == pytest.approx(0.1)
+
+
+def test_lethal_is_the_latest_perceptions_and_a_jump_forgets():
+    mem = CostMapMemory(reset_jump_m=2.0)
+    lethal = np.zeros(G.shape, bool)
+    lethal[1, 1] = True
+    known = np.ones(G.shape, bool)
+    mem.update(_cm(np.full(G.shape, 0.3), lethal), np.zeros(3), known=known)
+    out = mem.update(_cm(np.full(G.shape, 0.5)), np.zeros(3), known=np.zeros(G.shape, bool))
+    assert not out.lethal.any()  # the new perception saw no obstacle: none is remembered
+    np.testing.assert_allclose(out.cost, 0.3)  # its cost, unseen, is the memory's
+    out = mem.update(_cm(np.full(G.shape, 0.5)), np.array([3.0, 0.0, 0.0]), known=np.zeros(G.shape, bool))
+    np.testing.assert_array_equal(out.cost, 1.0)  # 3 m away: reset, nothing known
+
+
+def test_blend_one_with_everything_seen_is_the_latest_map():
+    rng = np.random.default_rng(0)
+    mem = CostMapMemory(blend=1.0)
+    for k in range(3):
+        c = rng.random(G.shape).astype(np.float32) * 0.99
+        out = mem.update(_cm(c), np.array([0.1 * k, 0.0, 0.05 * k]))
+        np.testing.assert_array_equal(out.cost, c)
+
+
+def test_warp_round_trip_and_bad_input():
+    rng = np.random.default_rng(1)
+    v = rng.random(G.shape)
+    p0, p1 = np.array([1.0, 2.0, 0.3]), np.array([1.0 + 0.5 * math.cos(0.3), 2.0 + 0.5 * math.sin(0.3), 0.3])
+    back = warp_ego(warp_ego(v, G, p0, p1, -1.0), G, p1, p0, -1.0)
+    seen = back >= 0
+    assert seen.mean() > 0.8
+    np.testing.assert_array_equal(back[seen], v[seen])
+    with pytest.raises(ValueError, match="grid's shape"):
+        warp_ego(v[:3], G, p0, p1, 0.0)
+    with pytest.raises(ValueError, match="blend"):
+        CostMapMemory(blend=0.0)
+    with pytest.raises(ValueError, match="reset_jump_m"):
+        CostMapMemory(reset_jump_m=0.0)
+    mem = CostMapMemory()
+    with pytest.raises(RuntimeError, match="update first"):
+        mem.at(np.zeros(3))
+    with pytest.raises(ValueError, match="known"):
+        mem.update(_cm(v), np.zeros(3), known=np.ones((2, 2), bool))
