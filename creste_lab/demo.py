@@ -357,7 +357,8 @@ def mission_reading(summary: dict) -> str | None:
         return None
     verdict = "fewer than" if c < g else ("as many as" if c == g else "more than")
     return (f"Reading: on the same {route:.0f} m route, with the same LiDAR obstacle check, CREStE (sensors through "
-            f"the encoder and the learned reward) needed {c} interventions, {verdict} geometric-only's {g}. One mission "
+            f"the encoder and the learned reward) needed {c} intervention{'' if c == 1 else 's'}, {verdict} geometric-only's "
+            f"{g}. One mission "
             "is one draw: `creste-lab evaluate` runs the benchmark over many missions and seeds.")
 
 

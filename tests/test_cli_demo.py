@@ -29,7 +29,8 @@ def test_demo_runs_the_whole_chain(tmp_path):
     table = (tmp_path / "metrics.md").read_text()
     assert "| mission | creste.interventions |" in table and "| runtime | rate_hz |" in table
     g, c = int(s["mission.geometric.interventions"]), int(s["mission.creste.interventions"])
-    assert f"needed {c} interventions" in table and f"geometric-only's {g}." in table  # the one-line reading
+    noun = "intervention" if c == 1 else "interventions"
+    assert f"needed {c} {noun}," in table and f"geometric-only's {g}." in table  # the one-line reading
 
 
 def test_console_script_demo(tmp_path):
