@@ -7,18 +7,22 @@ straight, alongside a pond's edge or towards a bench, until no arc is free. The 
 (graph_navigation's cost-map client) does not plan on one frame: it accumulates the maps over odometry, so the ground
 beside the robot, seen when it was still ahead, stays known.
 
-:class:`CostMapMemory` does that. On every new perception (:meth:`CostMapMemory.update`) the remembered map is
-re-expressed in the new ego frame (:func:`warp_ego`, nearest cell) and fused cell by cell:
+:class:`CostMapMemory` does that. It keeps the costs in a world-fixed raster of the ego grid's resolution around the
+robot (re-centred by whole cells as the robot drives, so a remembered value never moves), and on every new
+perception (:meth:`CostMapMemory.update`) it reads the raster at the ego cells and fuses cell by cell:
 
 - a cell the new perception sees and the memory knows: ``blend · new + (1 − blend) · remembered``;
 - a cell only the new perception sees: the new cost;
 - a cell only the memory knows: the remembered cost (it left the field of view, e.g. beside the robot);
-- a cell neither knows: unknown, cost 1.
+- a cell neither knows: unknown, cost 1;
 
-Between perceptions, :meth:`CostMapMemory.at` gives the memory in the current ego frame. The lethal mask is not
-remembered: it is the latest perception's, warped (obstacle checks keep their own memory, and agents move). A pose
-jump longer than ``reset_jump_m`` (an operator putting the robot down elsewhere, a relocalisation) clears the memory.
-Cells behind the grid's edge are forgotten as the robot drives on.
+then writes the cells the perception saw back into the raster (each raster cell takes the ego cell its centre lies
+in, so a turn leaves no holes). Between perceptions, :meth:`CostMapMemory.at` reads the raster in the current ego
+frame. Each value is resampled once on the way in and once on the way out; re-warping an ego-frame memory on every
+update instead would let the remembered cells creep by up to half a cell per update (with the 10 Hz updates of the
+ground-truth perception they would travel along with the robot). The lethal mask is not remembered: it is the
+latest perception's, warped (:func:`warp_ego`; obstacle checks keep their own memory, and agents move). A pose jump
+longer than ``reset_jump_m`` (an operator putting the robot down elsewhere, a relocalisation) clears the memory.
 
 The reference's client keeps ``min(new, old + 255 / inflation_rate)`` for every newly seen cell, a cost that falls at
 once and rises by a fixed step per update; this module uses a plain blend instead (documented in ``docs/runtime.md``),
@@ -81,40 +85,97 @@ def warp_ego(values: np.ndarray, grid: BevGrid, pose_then: np.ndarray, pose_now:
 
 
 class CostMapMemory:
-    """Cost maps fused over odometry (module docstring). Stateful: one per robot and run."""
+    """Cost maps fused over odometry in a world-fixed raster (module docstring). Stateful: one per robot and run."""
 
-    def __init__(self, blend: float = 0.5, reset_jump_m: float = 2.0) -> None:
+    def __init__(self, blend: float = 0.5, reset_jump_m: float = 2.0, margin_m: float = 4.0) -> None:
         """``blend``: weight of the newest perception where the memory also knows a cell, in (0, 1] (1: the newest
         reading replaces the remembered one, but cells out of view are still kept). ``reset_jump_m``: a pose jump
-        longer than this between two calls clears the memory, metres (> 0).
+        longer than this between two calls clears the memory, metres (> 0). ``margin_m``: how far the robot may move
+        from the raster's centre before the raster is re-centred (by whole cells, so no value moves), metres (> 0).
 
         Raises:
-            ValueError: on a blend outside (0, 1] or a jump that is not > 0.
+            ValueError: on a blend outside (0, 1], or a jump or margin that is not > 0.
         """
         if not 0.0 < blend <= 1.0:
             raise ValueError(f"CostMapMemory: blend must be in (0, 1], got {blend}")
         if not reset_jump_m > 0:
             raise ValueError(f"CostMapMemory: reset_jump_m must be > 0, got {reset_jump_m}")
+        if not margin_m > 0:
+            raise ValueError(f"CostMapMemory: margin_m must be > 0, got {margin_m}")
         self.blend = float(blend)
         self.reset_jump_m = float(reset_jump_m)
+        self.margin_m = float(margin_m)
         self.reset()
 
     def reset(self) -> None:
         """Forget everything."""
-        self._cost: np.ndarray | None = None
-        self._known: np.ndarray | None = None
-        self._lethal: np.ndarray | None = None
+        self._cost: np.ndarray | None = None  # (n, n) world raster, [ix, iy]; NaN = unknown
+        self._origin = np.zeros(2)  # world (x, y) of the raster's corner, a multiple of the resolution
         self._grid: BevGrid | None = None
-        self._pose: np.ndarray | None = None
+        self._pose: np.ndarray | None = None  # pose of the last update
+        self._lethal: np.ndarray | None = None  # the last perception's lethal mask, in its ego frame
+        self._known: np.ndarray | None = None  # ego-frame known cells after the last update
 
     @property
     def known(self) -> np.ndarray | None:
         """(H, W) bool cells the memory knows, in the ego frame of the last update (``None`` before the first)."""
         return self._known
 
-    def _jumped(self, pose: np.ndarray) -> bool:
-        assert self._pose is not None
-        return float(np.hypot(*(pose[:2] - self._pose[:2]))) > self.reset_jump_m
+    # -- the world raster ---------------------------------------------------------------------
+
+    def _start(self, grid: BevGrid, pose: np.ndarray) -> None:
+        res = grid.resolution_m
+        reach = float(np.abs(grid.cell_centres()).max()) * math.sqrt(2.0) + res
+        n = int(math.ceil(2.0 * (reach + self.margin_m) / res))
+        self._grid, self._cost = grid, np.full((n, n), np.nan, np.float32)
+        self._origin = np.floor((pose[:2] - 0.5 * n * res) / res) * res
+
+    def _recentre(self, pose: np.ndarray) -> None:
+        assert self._cost is not None and self._grid is not None
+        res, n = self._grid.resolution_m, self._cost.shape[0]
+        centre = self._origin + 0.5 * n * res
+        if float(np.abs(pose[:2] - centre).max()) <= self.margin_m:
+            return
+        shift = np.round((pose[:2] - centre) / res).astype(int)  # whole cells
+        new = np.full_like(self._cost, np.nan)
+        src = [slice(max(0, s), min(n, n + s)) for s in shift]
+        dst = [slice(max(0, -s), min(n, n - s)) for s in shift]
+        new[dst[0], dst[1]] = self._cost[src[0], src[1]]
+        self._cost, self._origin = new, self._origin + shift * res
+
+    def _raster_index(self, world_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        assert self._cost is not None and self._grid is not None
+        ij = np.floor((world_xy - self._origin) / self._grid.resolution_m).astype(np.int64)
+        n = self._cost.shape[0]
+        return ij, (ij >= 0).all(-1) & (ij < n).all(-1)
+
+    def _sample(self, grid: BevGrid, pose: np.ndarray) -> np.ndarray:
+        """(H, W) the raster at the ego cells' centres seen from ``pose`` (NaN where unknown)."""
+        assert self._cost is not None
+        ij, inside = self._raster_index(_ego_to_world(grid.cell_centres().reshape(-1, 2), pose))
+        out = np.full(len(ij), np.nan, np.float32)
+        out[inside] = self._cost[ij[inside, 0], ij[inside, 1]]
+        return out.reshape(grid.shape)
+
+    def _write(self, grid: BevGrid, pose: np.ndarray, values: np.ndarray, known: np.ndarray) -> None:
+        """Every raster cell whose centre lies in a ``known`` ego cell takes that cell's value (no holes)."""
+        assert self._cost is not None
+        res, n = grid.resolution_m, self._cost.shape[0]
+        centres = grid.cell_centres().reshape(-1, 2)
+        corners = _ego_to_world(centres, pose)
+        lo = np.clip(np.floor((corners.min(0) - self._origin) / res).astype(int) - 1, 0, n)
+        hi = np.clip(np.ceil((corners.max(0) - self._origin) / res).astype(int) + 1, 0, n)
+        ix, iy = np.meshgrid(np.arange(lo[0], hi[0]), np.arange(lo[1], hi[1]), indexing="ij")
+        world = self._origin + (np.stack([ix, iy], -1).reshape(-1, 2) + 0.5) * res
+        c, s_ = math.cos(pose[2]), math.sin(pose[2])
+        d = world - pose[:2]
+        ego = np.stack([c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1]], 1)
+        e_ij, inside = grid.world_to_index(ego)
+        take = np.zeros(len(ego), bool)
+        take[inside] = known[e_ij[inside, 0], e_ij[inside, 1]]
+        self._cost[ix.reshape(-1)[take], iy.reshape(-1)[take]] = values[e_ij[take, 0], e_ij[take, 1]]
+
+    # -- the interface ------------------------------------------------------------------------
 
     def update(self, cost_map: CostMap, pose: np.ndarray, known: np.ndarray | None = None) -> CostMap:
         """Fuse a new perception seen at world pose ``pose`` ``(x, y, yaw)``; returns the fused map in its ego frame.
@@ -134,22 +195,21 @@ class CostMapMemory:
             raise ValueError(f"CostMapMemory.update: known must have the grid's shape {grid.shape}, got {new_known.shape}")
         if self._grid is not None and grid != self._grid:
             raise ValueError("CostMapMemory.update: the cost map's grid differs from the remembered maps' (reset first)")
-        new_cost = np.asarray(cost_map.cost, np.float32)
-        if self._cost is None or self._pose is None or self._known is None or self._jumped(pose):
-            cost, kn = np.where(new_known, new_cost, np.float32(1.0)), new_known.copy()
-        else:
-            old = warp_ego(self._cost, grid, self._pose, pose, 1.0)
-            old_known = warp_ego(self._known, grid, self._pose, pose, False).astype(bool)
-            both = new_known & old_known
-            cost = np.where(new_known, new_cost, np.where(old_known, old, np.float32(1.0)))
-            cost = np.where(both, self.blend * new_cost + (1.0 - self.blend) * old, cost)
-            kn = new_known | old_known
-        self._cost, self._known = cost.astype(np.float32), kn
-        self._lethal, self._grid, self._pose = np.asarray(cost_map.lethal, bool).copy(), grid, pose.copy()
-        return CostMap(self._cost.copy(), self._lethal.copy(), grid)
+        if self._cost is None or self._pose is None or float(np.hypot(*(pose[:2] - self._pose[:2]))) > self.reset_jump_m:
+            self._start(grid, pose)
+        self._recentre(pose)
+        new = np.asarray(cost_map.cost, np.float32)
+        old = self._sample(grid, pose)
+        old_known = ~np.isnan(old)
+        fused = np.where(old_known, self.blend * new + (1.0 - self.blend) * np.nan_to_num(old), new)
+        cost = np.where(new_known, fused, np.where(old_known, old, np.float32(1.0))).astype(np.float32)
+        self._write(grid, pose, cost, new_known)
+        self._pose, self._lethal, self._known = pose.copy(), np.asarray(cost_map.lethal, bool).copy(), new_known | old_known
+        return CostMap(cost, self._lethal.copy(), grid)
 
     def at(self, pose: np.ndarray) -> CostMap:
-        """The memory in the ego frame at ``pose`` (between perceptions; cells it does not know read 1).
+        """The memory in the ego frame at ``pose`` (between perceptions; cells it does not know read 1; the last
+        perception's lethal mask, warped).
 
         Raises:
             RuntimeError: before the first :meth:`update`.
@@ -158,6 +218,11 @@ class CostMapMemory:
             raise RuntimeError("CostMapMemory.at: nothing remembered yet (call update first)")
         pose = np.asarray(pose, np.float64).reshape(3)
         g = self._grid
-        cost = warp_ego(self._cost, g, self._pose, pose, 1.0).astype(np.float32)
-        lethal = warp_ego(self._lethal, g, self._pose, pose, False).astype(bool)
-        return CostMap(cost, lethal, g)
+        v = self._sample(g, pose)
+        cost = np.where(np.isnan(v), np.float32(1.0), v).astype(np.float32)
+        return CostMap(cost, warp_ego(self._lethal, g, self._pose, pose, False).astype(bool), g)
+
+
+def _ego_to_world(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    c, s = math.cos(float(pose[2])), math.sin(float(pose[2]))
+    return np.stack([pose[0] + c * xy[:, 0] - s * xy[:, 1], pose[1] + s * xy[:, 0] + c * xy[:, 1]], 1)

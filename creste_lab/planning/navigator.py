@@ -70,7 +70,7 @@ import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -78,6 +78,9 @@ from creste_lab.config import RigConfig
 from creste_lab.geometry import BevGrid
 from creste_lab.planning.arcs import ArcPlannerConfig, ArcScores, ArcSet, make_arcs, score_arcs
 from creste_lab.planning.global_planner import GlobalPlannerConfig, SubgoalTracker, carrot
+
+if TYPE_CHECKING:  # planning.memory imports this module
+    from creste_lab.planning.memory import CostMapMemory
 from creste_lab.planning.speed import SpeedConfig, next_speed
 
 __all__ = [
@@ -307,6 +310,10 @@ class LearnedCost:
     """Source of the lethal mask (its cost is ignored); ``None``: nothing is lethal."""
     max_cost: float = 1.0
     """Clamp of the normalised learned cost (the runtime uses 244/255)."""
+    memory: CostMapMemory | None = None
+    """Fuse every tick's cost with the earlier ticks' over the frame's pose (a
+    :class:`~creste_lab.planning.memory.CostMapMemory`; frames must carry ``x_m``, ``y_m``, ``yaw_rad``, as the
+    embedded world's ``SimFrame``), the cells the reward covers being the known ones; ``None``: each tick's own map."""
     last_reward: np.ndarray | None = field(default=None, init=False, repr=False)
     """(Hr, Wr) the last reward map (for plots)."""
 
@@ -335,7 +342,13 @@ class LearnedCost:
             lethal = self.obstacles(frame).lethal_on(self.grid)
         else:
             lethal = np.zeros(self.grid.shape, bool)
-        return CostMap(cost, lethal, self.grid)
+        if self.memory is None:
+            return CostMap(cost, lethal, self.grid)
+        valid = getattr(self.model, "valid_mask", None)
+        covered = np.ones(rg.shape, bool) if valid is None else np.asarray(valid, bool)
+        known = resample_bev(covered, rg, self.grid, False).astype(bool)
+        pose = np.array([frame.x_m, frame.y_m, frame.yaw_rad], np.float64)
+        return self.memory.update(CostMap(cost, lethal, self.grid), pose, known=known)
 
 
 # --------------------------------------------------------------------------------------------

@@ -90,3 +90,33 @@ def test_warp_round_trip_and_bad_input():
         mem.at(np.zeros(3))
     with pytest.raises(ValueError, match="known"):
         mem.update(_cm(v), np.zeros(3), known=np.ones((2, 2), bool))
+
+
+def test_no_drift_over_many_small_moves():
+    """A remembered value stays where it was seen in the world over 60 sub-cell steps (an ego-frame memory re-warped
+    on every update would creep with the robot)."""
+    mem = CostMapMemory(margin_m=1.0)  # small margin: the raster is re-centred on the way too
+    seen = np.zeros(G.shape, bool)
+    (r, c), = G.world_to_index(np.array([[1.75, 0.25]]))[0]
+    seen[r, c] = True
+    mem.update(_cm(np.where(seen, 0.1, 1.0)), np.zeros(3), known=seen)
+    nothing = np.zeros(G.shape, bool)
+    x = 0.0
+    for _ in range(60):
+        x += 0.03
+        mem.update(_cm(np.ones(G.shape)), np.array([x, 0.0, 0.0]), known=nothing)
+    out = mem.at(np.array([x, 0.0, 0.0]))
+    (r2, c2), = G.world_to_index(np.array([[1.75 - x, 0.25]]))[0]
+    assert out.cost[r2, c2] == pytest.approx(0.1)
+    assert int((out.cost < 1).sum()) == 1
+
+
+def test_a_turned_view_leaves_no_holes():
+    """A map seen at 45° is read back at the same pose without unknown cells inside what was seen."""
+    mem = CostMapMemory()
+    pose = np.array([0.3, -0.7, math.pi / 4])
+    mem.update(_cm(np.full(G.shape, 0.4)), pose, known=np.ones(G.shape, bool))
+    back = mem.at(pose)
+    interior = np.zeros(G.shape, bool)
+    interior[1:-1, 1:-1] = True
+    np.testing.assert_allclose(back.cost[interior], 0.4)
