@@ -32,6 +32,7 @@ def run(
     seed: int = 0,
     mcap: bool = False,
     allow_new_calibration: bool = False,
+    memory_blend: float | None = 0.5,
     progress: bool = True,
 ) -> None:
     """Run the deployed chain over recorded or live frames: cost maps, arcs, commands and a latency report.
@@ -57,6 +58,8 @@ def run(
         seed: seed of the live drive.
         mcap: also write ``run.mcap``.
         allow_new_calibration: accept a LiDAR–camera mounting different from the export's.
+        memory_blend: fuse each frame's cost map with the earlier frames' over their poses, this weight on the
+            newest (the map memory); None: plan on each frame's own map.
         progress: a progress bar.
     """
     import itertools
@@ -67,7 +70,7 @@ def run(
     from creste_lab.runtime.weights import lab_weights
 
     cfg = RuntimeConfig(device=device, precision=precision, channels_last=channels_last, compile=compile, threads=threads,
-                        allow_new_calibration=allow_new_calibration)  # fmt: skip
+                        allow_new_calibration=allow_new_calibration, memory_blend=memory_blend)  # fmt: skip
     pipe = CrestePipeline.from_exports(encoder or lab_weights("encoder"), reward or lab_weights("reward"), cfg)
     guidance, total, stats = None, None, None
     if source == "coda":

@@ -87,11 +87,14 @@ def warp_ego(values: np.ndarray, grid: BevGrid, pose_then: np.ndarray, pose_now:
 class CostMapMemory:
     """Cost maps fused over odometry in a world-fixed raster (module docstring). Stateful: one per robot and run."""
 
-    def __init__(self, blend: float = 0.5, reset_jump_m: float = 2.0, margin_m: float = 4.0) -> None:
+    def __init__(self, blend: float = 0.5, reset_jump_m: float = 2.0, margin_m: float = 4.0, *,
+                 keep_unseen: bool = True) -> None:
         """``blend``: weight of the newest perception where the memory also knows a cell, in (0, 1] (1: the newest
         reading replaces the remembered one, but cells out of view are still kept). ``reset_jump_m``: a pose jump
         longer than this between two calls clears the memory, metres (> 0). ``margin_m``: how far the robot may move
         from the raster's centre before the raster is re-centred (by whole cells, so no value moves), metres (> 0).
+        ``keep_unseen``: the returned maps show remembered cells the new perception does not see; ``False``: they read
+        unknown (1), so the memory only averages the cells in view over time (an ablation of the two effects).
 
         Raises:
             ValueError: on a blend outside (0, 1], or a jump or margin that is not > 0.
@@ -105,6 +108,7 @@ class CostMapMemory:
         self.blend = float(blend)
         self.reset_jump_m = float(reset_jump_m)
         self.margin_m = float(margin_m)
+        self.keep_unseen = bool(keep_unseen)
         self.reset()
 
     def reset(self) -> None:
@@ -115,6 +119,7 @@ class CostMapMemory:
         self._pose: np.ndarray | None = None  # pose of the last update
         self._lethal: np.ndarray | None = None  # the last perception's lethal mask, in its ego frame
         self._known: np.ndarray | None = None  # ego-frame known cells after the last update
+        self._last = np.zeros((0, 0), np.float32)  # the last returned cost
 
     @property
     def known(self) -> np.ndarray | None:
@@ -205,6 +210,9 @@ class CostMapMemory:
         cost = np.where(new_known, fused, np.where(old_known, old, np.float32(1.0))).astype(np.float32)
         self._write(grid, pose, cost, new_known)
         self._pose, self._lethal, self._known = pose.copy(), np.asarray(cost_map.lethal, bool).copy(), new_known | old_known
+        if not self.keep_unseen:
+            cost = np.where(new_known, cost, np.float32(1.0)).astype(np.float32)
+        self._last = cost
         return CostMap(cost, self._lethal.copy(), grid)
 
     def at(self, pose: np.ndarray) -> CostMap:
@@ -218,8 +226,11 @@ class CostMapMemory:
             raise RuntimeError("CostMapMemory.at: nothing remembered yet (call update first)")
         pose = np.asarray(pose, np.float64).reshape(3)
         g = self._grid
-        v = self._sample(g, pose)
-        cost = np.where(np.isnan(v), np.float32(1.0), v).astype(np.float32)
+        if self.keep_unseen:
+            v = self._sample(g, pose)
+            cost = np.where(np.isnan(v), np.float32(1.0), v).astype(np.float32)
+        else:  # only what the last perception saw
+            cost = warp_ego(self._last, g, self._pose, pose, 1.0).astype(np.float32)
         return CostMap(cost, warp_ego(self._lethal, g, self._pose, pose, False).astype(bool), g)
 
 

@@ -120,3 +120,17 @@ def test_a_turned_view_leaves_no_holes():
     interior = np.zeros(G.shape, bool)
     interior[1:-1, 1:-1] = True
     np.testing.assert_allclose(back.cost[interior], 0.4)
+
+
+def test_keep_unseen_off_averages_only_what_is_in_view():
+    mem = CostMapMemory(blend=0.5, keep_unseen=False)
+    k1 = np.zeros(G.shape, bool)
+    k1[:, :4] = True
+    mem.update(_cm(np.full(G.shape, 0.8)), np.zeros(3), known=k1)
+    k2 = np.zeros(G.shape, bool)
+    k2[:, 2:6] = True
+    out = mem.update(_cm(np.full(G.shape, 0.4)), np.zeros(3), known=k2)
+    np.testing.assert_allclose(out.cost[:, 2:4], 0.6)  # seen twice: averaged
+    np.testing.assert_allclose(out.cost[:, 4:6], 0.4)
+    np.testing.assert_array_equal(out.cost[:, :2], 1.0)  # remembered but out of view: not shown
+    np.testing.assert_array_equal(mem.at(np.zeros(3)).cost, out.cost)
