@@ -32,6 +32,8 @@ __all__ = [
     "se2_inverse",
     "se2_params",
     "se3_to_se2",
+    "ego_to_world",
+    "world_to_ego",
     "intrinsics_from_fov",
     "project_points",
     "backproject",
@@ -198,6 +200,28 @@ def se2_params(T: np.ndarray) -> np.ndarray:
     """(..., 3, 3) SE(2) matrices to (..., 3) arrays of (x_m, y_m, theta_rad)."""
     T = np.asarray(T, dtype=np.float64)
     return np.stack([T[..., 0, 2], T[..., 1, 2], np.arctan2(T[..., 1, 0], T[..., 0, 0])], axis=-1)
+
+
+def ego_to_world(pose_xyyaw: np.ndarray, xy_ego: np.ndarray) -> np.ndarray:
+    """(..., 2) ego-frame points of the planar pose ``(x, y, yaw)`` to world (x, y).
+
+    Example:
+        >>> ego_to_world(np.array([1.0, 2.0, math.pi / 2]), np.array([1.0, 0.0])).round(6).tolist()
+        [1.0, 3.0]
+    """
+    x0, y0, th = np.asarray(pose_xyyaw, dtype=np.float64)
+    p = np.asarray(xy_ego, dtype=np.float64)
+    c, s = math.cos(th), math.sin(th)
+    return np.stack([x0 + c * p[..., 0] - s * p[..., 1], y0 + s * p[..., 0] + c * p[..., 1]], -1)
+
+
+def world_to_ego(pose_xyyaw: np.ndarray, xy_world: np.ndarray) -> np.ndarray:
+    """(..., 2) world (x, y) points in the ego frame of the planar pose ``(x, y, yaw)`` (inverse of
+    :func:`ego_to_world`)."""
+    x0, y0, th = np.asarray(pose_xyyaw, dtype=np.float64)
+    d = np.asarray(xy_world, dtype=np.float64) - (x0, y0)
+    c, s = math.cos(th), math.sin(th)
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
 
 
 def se3_to_se2(T: np.ndarray) -> np.ndarray:

@@ -30,7 +30,7 @@ which treats a cheaper and a dearer new reading alike.
 
 Example:
     >>> import numpy as np
-    >>> from creste_lab.geometry import BevGrid
+    >>> from creste_lab.geometry import BevGrid, ego_to_world, world_to_ego
     >>> from creste_lab.planning.navigator import CostMap
     >>> g = BevGrid.centred(4, 4, 1.0)
     >>> mem = CostMapMemory(blend=0.5)
@@ -49,7 +49,7 @@ import math
 
 import numpy as np
 
-from creste_lab.geometry import BevGrid
+from creste_lab.geometry import BevGrid, ego_to_world, world_to_ego
 from creste_lab.planning.navigator import CostMap
 
 __all__ = ["CostMapMemory", "warp_ego"]
@@ -71,13 +71,7 @@ def warp_ego(values: np.ndarray, grid: BevGrid, pose_then: np.ndarray, pose_now:
     if v.shape != grid.shape:
         raise ValueError(f"warp_ego: values must have the grid's shape {grid.shape}, got {v.shape}")
     xy = grid.cell_centres().reshape(-1, 2)
-    x1, y1, t1 = (float(a) for a in pose_now)
-    x0, y0, t0 = (float(a) for a in pose_then)
-    c1, s1 = math.cos(t1), math.sin(t1)
-    wx, wy = x1 + c1 * xy[:, 0] - s1 * xy[:, 1], y1 + s1 * xy[:, 0] + c1 * xy[:, 1]
-    c0, s0 = math.cos(t0), math.sin(t0)
-    dx, dy = wx - x0, wy - y0
-    ij, inside = grid.world_to_index(np.stack([c0 * dx + s0 * dy, -s0 * dx + c0 * dy], 1))
+    ij, inside = grid.world_to_index(world_to_ego(pose_then, ego_to_world(pose_now, xy)))
     out = np.full(len(xy), fill, dtype=np.result_type(v.dtype, np.asarray(fill).dtype))
     ij = ij[inside]
     out[inside] = v[ij[:, 0], ij[:, 1]]
@@ -120,6 +114,7 @@ class CostMapMemory:
         self._lethal: np.ndarray | None = None  # the last perception's lethal mask, in its ego frame
         self._known: np.ndarray | None = None  # ego-frame known cells after the last update
         self._last = np.zeros((0, 0), np.float32)  # the last returned cost
+        self._centres = np.zeros((0, 2))  # the ego grid's cell centres, (H·W, 2)
 
     @property
     def known(self) -> np.ndarray | None:
@@ -133,6 +128,7 @@ class CostMapMemory:
         reach = float(np.abs(grid.cell_centres()).max()) * math.sqrt(2.0) + res
         n = int(math.ceil(2.0 * (reach + self.margin_m) / res))
         self._grid, self._cost = grid, np.full((n, n), np.nan, np.float32)
+        self._centres = grid.cell_centres().reshape(-1, 2)
         self._origin = np.floor((pose[:2] - 0.5 * n * res) / res) * res
 
     def _recentre(self, pose: np.ndarray) -> None:
@@ -157,7 +153,7 @@ class CostMapMemory:
     def _sample(self, grid: BevGrid, pose: np.ndarray) -> np.ndarray:
         """(H, W) the raster at the ego cells' centres seen from ``pose`` (NaN where unknown)."""
         assert self._cost is not None
-        ij, inside = self._raster_index(_ego_to_world(grid.cell_centres().reshape(-1, 2), pose))
+        ij, inside = self._raster_index(ego_to_world(pose, self._centres))
         out = np.full(len(ij), np.nan, np.float32)
         out[inside] = self._cost[ij[inside, 0], ij[inside, 1]]
         return out.reshape(grid.shape)
@@ -166,17 +162,13 @@ class CostMapMemory:
         """Every raster cell whose centre lies in a ``known`` ego cell takes that cell's value (no holes)."""
         assert self._cost is not None
         res, n = grid.resolution_m, self._cost.shape[0]
-        centres = grid.cell_centres().reshape(-1, 2)
-        corners = _ego_to_world(centres, pose)
-        lo = np.clip(np.floor((corners.min(0) - self._origin) / res).astype(int) - 1, 0, n)
-        hi = np.clip(np.ceil((corners.max(0) - self._origin) / res).astype(int) + 1, 0, n)
+        seen = ego_to_world(pose, self._centres)  # the ego cells' centres in the world: their bounding box
+        lo = np.clip(np.floor((seen.min(0) - self._origin) / res).astype(int) - 1, 0, n)
+        hi = np.clip(np.ceil((seen.max(0) - self._origin) / res).astype(int) + 1, 0, n)
         ix, iy = np.meshgrid(np.arange(lo[0], hi[0]), np.arange(lo[1], hi[1]), indexing="ij")
         world = self._origin + (np.stack([ix, iy], -1).reshape(-1, 2) + 0.5) * res
-        c, s_ = math.cos(pose[2]), math.sin(pose[2])
-        d = world - pose[:2]
-        ego = np.stack([c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1]], 1)
-        e_ij, inside = grid.world_to_index(ego)
-        take = np.zeros(len(ego), bool)
+        e_ij, inside = grid.world_to_index(world_to_ego(pose, world))
+        take = np.zeros(len(world), bool)
         take[inside] = known[e_ij[inside, 0], e_ij[inside, 1]]
         self._cost[ix.reshape(-1)[take], iy.reshape(-1)[take]] = values[e_ij[take, 0], e_ij[take, 1]]
 
@@ -232,8 +224,3 @@ class CostMapMemory:
         else:  # only what the last perception saw
             cost = warp_ego(self._last, g, self._pose, pose, 1.0).astype(np.float32)
         return CostMap(cost, warp_ego(self._lethal, g, self._pose, pose, False).astype(bool), g)
-
-
-def _ego_to_world(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    c, s = math.cos(float(pose[2])), math.sin(float(pose[2]))
-    return np.stack([pose[0] + c * xy[:, 0] - s * xy[:, 1], pose[1] + s * xy[:, 0] + c * xy[:, 1]], 1)

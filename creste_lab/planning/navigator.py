@@ -78,10 +78,10 @@ from creste_lab.config import RigConfig
 from creste_lab.geometry import BevGrid
 from creste_lab.planning.arcs import ArcPlannerConfig, ArcScores, ArcSet, make_arcs, score_arcs
 from creste_lab.planning.global_planner import GlobalPlannerConfig, SubgoalTracker, carrot
+from creste_lab.planning.speed import SpeedConfig, next_speed
 
 if TYPE_CHECKING:  # planning.memory imports this module
     from creste_lab.planning.memory import CostMapMemory
-from creste_lab.planning.speed import SpeedConfig, next_speed
 
 __all__ = [
     "BevFeatureSource",

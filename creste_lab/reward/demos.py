@@ -26,7 +26,6 @@ raises ``ValueError``.
 from __future__ import annotations
 
 import logging
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,7 +36,7 @@ import torch
 from scipy.spatial.distance import directed_hausdorff
 from torch import Tensor
 
-from creste_lab.geometry import BevGrid
+from creste_lab.geometry import BevGrid, ego_to_world, world_to_ego
 from creste_lab.reward.bev_inputs import world_bev_cost, world_bev_features
 from creste_lab.reward.config import DemoConfig, RewardGridSpec
 
@@ -83,18 +82,7 @@ def window_ego_xy(poses_xyyaw: np.ndarray, start: int, count: int) -> np.ndarray
     """
     poses = np.asarray(poses_xyyaw, dtype=np.float64)
     idx = np.minimum(np.arange(start, start + count), len(poses) - 1)
-    x0, y0, th = poses[start]
-    d = poses[idx, :2] - (x0, y0)
-    c, s = math.cos(th), math.sin(th)
-    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], -1)
-
-
-def ego_to_world(pose_xyyaw: np.ndarray, xy_ego: np.ndarray) -> np.ndarray:
-    """(..., 2) ego-frame points of the pose ``(x, y, yaw)`` to world (x, y)."""
-    x0, y0, th = np.asarray(pose_xyyaw, dtype=np.float64)
-    p = np.asarray(xy_ego, dtype=np.float64)
-    c, s = math.cos(th), math.sin(th)
-    return np.stack([x0 + c * p[..., 0] - s * p[..., 1], y0 + s * p[..., 0] + c * p[..., 1]], -1)
+    return world_to_ego(poses[start], poses[idx, :2])
 
 
 def select_windows(poses_xyyaw: np.ndarray, cfg: DemoConfig) -> list[tuple[int, float]]:

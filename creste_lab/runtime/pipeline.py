@@ -44,7 +44,7 @@ import numpy as np
 import torch
 
 from creste_lab.config import PipelineConfig
-from creste_lab.geometry import BevGrid
+from creste_lab.geometry import BevGrid, yaw_of
 from creste_lab.planning.memory import CostMapMemory
 from creste_lab.planning.navigator import (
     CostMap,
@@ -81,7 +81,7 @@ def frame_pose(T_world_lidar: np.ndarray) -> np.ndarray:
         [2.0, -1.0, 1.5708]
     """
     T = np.asarray(T_world_lidar, np.float64)
-    return np.array([T[0, 3], T[1, 3], float(np.arctan2(T[1, 0], T[0, 0]))])
+    return np.array([T[0, 3], T[1, 3], yaw_of(T)])
 
 
 @dataclass(frozen=True)

@@ -208,6 +208,28 @@ class TestLearnedCost:
         assert cm.lethal.sum() == _box(1.0, 1.4, -0.2, 0.2).sum()  # the shared obstacle check
         assert src.last_reward.shape == (32, 32)
 
+    def test_memory_keeps_what_left_the_models_view(self):
+        """With a memory, a cell the reward covered at the first tick keeps its cost after a turn takes it out of the
+        model's view; without one it reads unknown (1)."""
+        from creste_lab.eval.costs import SimFrame
+        from creste_lab.planning.memory import CostMapMemory
+
+        def features(frame, grid):
+            f = np.zeros((2, *grid.shape), np.float32)
+            f[0, :, :8] = 1.0  # high reward on the far left
+            return f
+
+        world_xy = np.array([[0.0, 5.0]])  # 5 m left of the start: covered, the cheapest cells (cost 0)
+        turned = SimFrame(0.1, 0.0, 0.0, math.pi)  # turned round: the point is now 5 m to the right, out of view
+        for memory, expect in ((CostMapMemory(), 0.0), (None, 1.0)):
+            src = LearnedCost(_ToyReward(), features, GRID, memory=memory)
+            first = src(SimFrame(0.0, 0.0, 0.0, 0.0))
+            (r, c), = GRID.world_to_index(world_xy)[0]
+            (r2, c2), = GRID.world_to_index(np.array([[0.0, -5.0]]))[0]
+            out = src(turned)
+            assert first.cost[r, c] == 0.0
+            assert out.cost[r2, c2] == pytest.approx(expect)
+
     def test_exceptions(self):
         with pytest.raises(TypeError, match="input_grid"):
             LearnedCost(lambda f: f, lambda fr, g: np.zeros((1, *g.shape)), GRID)
