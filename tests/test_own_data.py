@@ -53,6 +53,19 @@ def test_core_stages_never_import_the_simulator():
     assert not text, text
 
 
+def test_core_stages_never_import_the_layers_above_them():
+    """Nor the benchmark, the figures, the demo or the commands (docs/conventions.md, "How the package is layered")."""
+    above = ("creste_lab.eval", "creste_lab.viz", "creste_lab.demo", "creste_lab.cli", "creste_lab.commands")
+    offenders = {}
+    for stage in CORE:
+        for f in sorted((PACKAGE / stage).rglob("*.py")):
+            bad = sorted(m for m in _imported_modules(f) if any(m == a or m.startswith(a + ".") for a in above))
+            if bad:
+                offenders[f.relative_to(PACKAGE).as_posix()] = bad
+    assert not offenders, f"core stages import the layers above them: {offenders}"
+    assert "creste_lab.sim.generate" in _imported_modules(PACKAGE / "demo.py")  # the scan sees lazy imports
+
+
 def test_core_stages_import_with_the_simulator_blocked():
     modules = sorted(".".join(f.relative_to(PACKAGE.parent).with_suffix("").parts)
                      for s in CORE for f in (PACKAGE / s).rglob("*.py") if f.name != "__init__.py")  # fmt: skip
