@@ -184,6 +184,18 @@ class PipelineConfig:
         """A JSON-serialisable dict of every field."""
         return dataclasses.asdict(self)
 
+    @property
+    def lidar_ground_near_m(self) -> float:
+        """The nearest flat ground the LiDAR's lowest beam reaches, metres from the sensor (0 if no beam points down):
+        closer ground has no return, so camera features there are lifted by predicted depth alone.
+
+        Example:
+            >>> round(PipelineConfig().lidar_ground_near_m, 2)  # 0.75 m high, lowest beam 22.5° down
+            1.81
+        """
+        down = -math.radians(self.lidar.vfov_min_deg)
+        return self.rig.lidar_height_m / math.tan(down) if down > 0 else 0.0
+
     @classmethod
     def from_dict(cls, d: dict) -> PipelineConfig:
         """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError``."""

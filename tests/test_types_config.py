@@ -2,11 +2,12 @@
 
 import dataclasses
 import json
+import math
 
 import numpy as np
 import pytest
 
-from creste_lab.config import PipelineConfig, fast_mode, get_preset
+from creste_lab.config import LidarConfig, PipelineConfig, RigConfig, fast_mode, get_preset
 from creste_lab.geometry import intrinsics_from_fov, rot_z, se3
 from creste_lab.presets import PRESET_NAMES, PresetConfig, preset_config
 from creste_lab.types import Calibration, GpsFix, SensorFrame, Trajectory, check_array
@@ -152,3 +153,12 @@ class TestPresetTree:
     def test_unknown_preset(self):
         with pytest.raises(ValueError, match=r"unknown preset 'huge'; valid presets: \['lab', 'paper'\]"):
             preset_config("huge")
+
+
+def test_lidar_ground_near_m_follows_the_rig():
+    """Where the lowest beam meets flat ground: h / tan(down angle); 0 when no beam points down."""
+    cfg = PipelineConfig(rig=RigConfig(lidar_height_m=1.0), lidar=LidarConfig(vfov_min_deg=-45.0, vfov_max_deg=10.0))
+    assert cfg.lidar_ground_near_m == pytest.approx(1.0)
+    flat = dataclasses.replace(cfg, lidar=LidarConfig(vfov_min_deg=0.0, vfov_max_deg=10.0))
+    assert flat.lidar_ground_near_m == 0.0
+    assert PipelineConfig().lidar_ground_near_m == pytest.approx(0.75 / math.tan(math.radians(22.5)))

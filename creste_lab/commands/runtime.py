@@ -33,6 +33,7 @@ def run(
     mcap: bool = False,
     allow_new_calibration: bool = False,
     memory_blend: float | None = 0.5,
+    memory_near_weight: float = 0.25,
     progress: bool = True,
 ) -> None:
     """Run the deployed chain over recorded or live frames: cost maps, arcs, commands and a latency report.
@@ -60,6 +61,8 @@ def run(
         allow_new_calibration: accept a LiDAR–camera mounting different from the export's.
         memory_blend: fuse each frame's cost map with the earlier frames' over their poses, this weight on the
             newest (the map memory); None: plan on each frame's own map.
+        memory_near_weight: in the memory, a reading of ground closer than the LiDAR's lowest beam reaches weighs
+            this much against 1 for the others (``RuntimeConfig.memory_near_weight``).
         progress: a progress bar.
     """
     import itertools
@@ -70,7 +73,8 @@ def run(
     from creste_lab.runtime.weights import lab_weights
 
     cfg = RuntimeConfig(device=device, precision=precision, channels_last=channels_last, compile=compile, threads=threads,
-                        allow_new_calibration=allow_new_calibration, memory_blend=memory_blend)  # fmt: skip
+                        allow_new_calibration=allow_new_calibration, memory_blend=memory_blend,
+                        memory_near_weight=memory_near_weight)  # fmt: skip
     pipe = CrestePipeline.from_exports(encoder or lab_weights("encoder"), reward or lab_weights("reward"), cfg)
     guidance, total, stats = None, None, None
     if source == "coda":

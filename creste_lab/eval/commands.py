@@ -188,6 +188,8 @@ class SensorChain:
     memory_blend: float | None = 0.5
     """The weight of the newest perception in the chain's map memory (``RuntimeConfig.memory_blend``); ``None``: plan
     on the latest perception alone."""
+    memory_near_weight: float = 0.25
+    """The memory's weight of readings closer than the LiDAR's nearest ground (``RuntimeConfig.memory_near_weight``)."""
 
     def source(self, world: World, grid: BevGrid, agents: AgentObstacles, sensor: SensorGeometryConfig) -> CostSource:
         """A fresh :class:`~creste_lab.eval.closed_loop.SensorLoopCost` with the shared LiDAR check's lethal mask."""
@@ -195,7 +197,8 @@ class SensorChain:
         from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
 
         pipe = CrestePipeline.from_exports(Path(self.encoder_dir), Path(self.reward_dir),
-                                           RuntimeConfig(precision=self.precision, memory_blend=self.memory_blend))
+                                           RuntimeConfig(precision=self.precision, memory_blend=self.memory_blend,
+                                                         memory_near_weight=self.memory_near_weight))
         return SensorLoopCost(pipe, world, agents.agent_set, period_ticks=self.period_ticks, seed=sensor.seed,
                               obstacles=LidarGeometryCost(world, grid, agents, sensor))  # fmt: skip
 
@@ -536,6 +539,8 @@ def evaluate(
     runtime_encoder: Path | None = None,
     runtime_reward: Path | None = None,
     runtime_memory_blend: float | None = 0.5,
+    runtime_period_ticks: int = 5,
+    runtime_memory_near_weight: float = 0.25,
     figures: bool = True,
     replays: bool = True,
 ) -> EvaluationResult:
@@ -577,6 +582,9 @@ def evaluate(
             trained on that encoder's features).
         runtime_memory_blend: ``creste_sensors`` fuses its perceptions over odometry with this weight on the newest
             (`creste_lab.planning.memory.CostMapMemory`); None: it plans on the latest perception alone.
+        runtime_period_ticks: ``creste_sensors`` perceives every this many control ticks (5 at 10 Hz = 2 Hz).
+        runtime_memory_near_weight: the memory's weight of readings of ground closer than the LiDAR reaches
+            (``RuntimeConfig.memory_near_weight``).
         figures: Write a map figure per mission.
         replays: Write a replay record per run.
 
@@ -598,7 +606,8 @@ def evaluate(
         from creste_lab.runtime.weights import lab_weights
 
         chain = SensorChain(Path(runtime_encoder or lab_weights("encoder")),
-                            Path(runtime_reward or lab_weights("reward")), memory_blend=runtime_memory_blend)  # fmt: skip
+                            Path(runtime_reward or lab_weights("reward")), memory_blend=runtime_memory_blend,
+                            period_ticks=runtime_period_ticks, memory_near_weight=runtime_memory_near_weight)  # fmt: skip
         models["creste_sensors"] = chain
         log.info("evaluate: encoder in the loop: %s, %s", chain.encoder_dir, chain.reward_dir)
     if shipped_rewards and tree.name == "lab" and reward_loader == "creste_lab.eval.learned:load_reward_model":

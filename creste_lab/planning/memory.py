@@ -24,6 +24,15 @@ ground-truth perception they would travel along with the robot). The lethal mask
 latest perception's, warped (:func:`warp_ego`; obstacle checks keep their own memory, and agents move). A pose jump
 longer than ``reset_jump_m`` (an operator putting the robot down elsewhere, a relocalisation) clears the memory.
 
+Not every reading is worth the same. Ground closer than ``near_m`` (by default the nearest ground the LiDAR's
+lowest beam reaches, 1.8 m on the lab rig) has no LiDAR return to anchor the camera's features, so the encoder places
+them by its predicted depth alone, and on held-out areas those readings are the least reliable ones
+(``docs/runtime.md``). With ``near_weight < 1`` such a reading counts less: each raster cell keeps the trust ``t`` of
+what it remembers (1 for a reading beyond ``near_m``, ``near_weight`` for one inside it), and a reading of weight
+``w`` enters with the share ``s = blend · w / max(w, t)``; the cell's trust becomes ``s · w + (1 − s) · t``. A cell
+seen well from afar then barely moves when the robot drives over it, and a cell seen only up close still takes the
+reading. With every weight 1 the rule is the plain blend.
+
 The reference's client keeps ``min(new, old + 255 / inflation_rate)`` for every newly seen cell, a cost that falls at
 once and rises by a fixed step per update; this module uses a plain blend instead (documented in ``docs/runtime.md``),
 which treats a cheaper and a dearer new reading alike.
@@ -82,16 +91,18 @@ class CostMapMemory:
     """Cost maps fused over odometry in a world-fixed raster (module docstring). Stateful: one per robot and run."""
 
     def __init__(self, blend: float = 0.5, reset_jump_m: float = 2.0, margin_m: float = 4.0, *,
-                 keep_unseen: bool = True) -> None:
+                 keep_unseen: bool = True, near_m: float = 0.0, near_weight: float = 1.0) -> None:
         """``blend``: weight of the newest perception where the memory also knows a cell, in (0, 1] (1: the newest
         reading replaces the remembered one, but cells out of view are still kept). ``reset_jump_m``: a pose jump
         longer than this between two calls clears the memory, metres (> 0). ``margin_m``: how far the robot may move
         from the raster's centre before the raster is re-centred (by whole cells, so no value moves), metres (> 0).
         ``keep_unseen``: the returned maps show remembered cells the new perception does not see; ``False``: they read
         unknown (1), so the memory only averages the cells in view over time (an ablation of the two effects).
+        ``near_m``, ``near_weight``: a reading of a cell closer to the robot than ``near_m`` metres (≥ 0) weighs
+        ``near_weight`` (in (0, 1]) against 1 for the others (module docstring).
 
         Raises:
-            ValueError: on a blend outside (0, 1], or a jump or margin that is not > 0.
+            ValueError: on a blend or near weight outside (0, 1], a jump or margin that is not > 0, a negative near_m.
         """
         if not 0.0 < blend <= 1.0:
             raise ValueError(f"CostMapMemory: blend must be in (0, 1], got {blend}")
@@ -99,15 +110,21 @@ class CostMapMemory:
             raise ValueError(f"CostMapMemory: reset_jump_m must be > 0, got {reset_jump_m}")
         if not margin_m > 0:
             raise ValueError(f"CostMapMemory: margin_m must be > 0, got {margin_m}")
+        if not near_m >= 0:
+            raise ValueError(f"CostMapMemory: near_m must be >= 0, got {near_m}")
+        if not 0.0 < near_weight <= 1.0:
+            raise ValueError(f"CostMapMemory: near_weight must be in (0, 1], got {near_weight}")
         self.blend = float(blend)
         self.reset_jump_m = float(reset_jump_m)
         self.margin_m = float(margin_m)
         self.keep_unseen = bool(keep_unseen)
+        self.near_m, self.near_weight = float(near_m), float(near_weight)
         self.reset()
 
     def reset(self) -> None:
         """Forget everything."""
         self._cost: np.ndarray | None = None  # (n, n) world raster, [ix, iy]; NaN = unknown
+        self._trust = np.zeros((0, 0), np.float32)  # (n, n) trust of what each raster cell remembers
         self._origin = np.zeros(2)  # world (x, y) of the raster's corner, a multiple of the resolution
         self._grid: BevGrid | None = None
         self._pose: np.ndarray | None = None  # pose of the last update
@@ -115,6 +132,7 @@ class CostMapMemory:
         self._known: np.ndarray | None = None  # ego-frame known cells after the last update
         self._last = np.zeros((0, 0), np.float32)  # the last returned cost
         self._centres = np.zeros((0, 2))  # the ego grid's cell centres, (H·W, 2)
+        self._reading_weight = np.zeros((0, 0), np.float32)  # (H, W) weight of a reading in each ego cell
 
     @property
     def known(self) -> np.ndarray | None:
@@ -128,7 +146,10 @@ class CostMapMemory:
         reach = float(np.abs(grid.cell_centres()).max()) * math.sqrt(2.0) + res
         n = int(math.ceil(2.0 * (reach + self.margin_m) / res))
         self._grid, self._cost = grid, np.full((n, n), np.nan, np.float32)
+        self._trust = np.ones((n, n), np.float32)
         self._centres = grid.cell_centres().reshape(-1, 2)
+        near = np.hypot(*grid.cell_centres().transpose(2, 0, 1)) < self.near_m
+        self._reading_weight = np.where(near, np.float32(self.near_weight), np.float32(1.0)).astype(np.float32)
         self._origin = np.floor((pose[:2] - 0.5 * n * res) / res) * res
 
     def _recentre(self, pose: np.ndarray) -> None:
@@ -138,11 +159,12 @@ class CostMapMemory:
         if float(np.abs(pose[:2] - centre).max()) <= self.margin_m:
             return
         shift = np.round((pose[:2] - centre) / res).astype(int)  # whole cells
-        new = np.full_like(self._cost, np.nan)
+        new, trust = np.full_like(self._cost, np.nan), np.ones_like(self._trust)
         src = [slice(max(0, s), min(n, n + s)) for s in shift]
         dst = [slice(max(0, -s), min(n, n - s)) for s in shift]
         new[dst[0], dst[1]] = self._cost[src[0], src[1]]
-        self._cost, self._origin = new, self._origin + shift * res
+        trust[dst[0], dst[1]] = self._trust[src[0], src[1]]
+        self._cost, self._trust, self._origin = new, trust, self._origin + shift * res
 
     def _raster_index(self, world_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         assert self._cost is not None and self._grid is not None
@@ -150,16 +172,18 @@ class CostMapMemory:
         n = self._cost.shape[0]
         return ij, (ij >= 0).all(-1) & (ij < n).all(-1)
 
-    def _sample(self, grid: BevGrid, pose: np.ndarray) -> np.ndarray:
-        """(H, W) the raster at the ego cells' centres seen from ``pose`` (NaN where unknown)."""
+    def _sample(self, grid: BevGrid, pose: np.ndarray, raster: np.ndarray | None = None) -> np.ndarray:
+        """(H, W) the cost raster (or ``raster``) at the ego cells' centres seen from ``pose`` (NaN outside it)."""
         assert self._cost is not None
+        src = self._cost if raster is None else raster
         ij, inside = self._raster_index(ego_to_world(pose, self._centres))
         out = np.full(len(ij), np.nan, np.float32)
-        out[inside] = self._cost[ij[inside, 0], ij[inside, 1]]
+        out[inside] = src[ij[inside, 0], ij[inside, 1]]
         return out.reshape(grid.shape)
 
-    def _write(self, grid: BevGrid, pose: np.ndarray, values: np.ndarray, known: np.ndarray) -> None:
-        """Every raster cell whose centre lies in a ``known`` ego cell takes that cell's value (no holes)."""
+    def _write(self, grid: BevGrid, pose: np.ndarray, values: np.ndarray, known: np.ndarray,
+               trust: np.ndarray) -> None:  # fmt: skip
+        """Every raster cell whose centre lies in a ``known`` ego cell takes that cell's value and trust (no holes)."""
         assert self._cost is not None
         res, n = grid.resolution_m, self._cost.shape[0]
         seen = ego_to_world(pose, self._centres)  # the ego cells' centres in the world: their bounding box
@@ -170,7 +194,9 @@ class CostMapMemory:
         e_ij, inside = grid.world_to_index(world_to_ego(pose, world))
         take = np.zeros(len(world), bool)
         take[inside] = known[e_ij[inside, 0], e_ij[inside, 1]]
-        self._cost[ix.reshape(-1)[take], iy.reshape(-1)[take]] = values[e_ij[take, 0], e_ij[take, 1]]
+        rx, ry = ix.reshape(-1)[take], iy.reshape(-1)[take]
+        self._cost[rx, ry] = values[e_ij[take, 0], e_ij[take, 1]]
+        self._trust[rx, ry] = trust[e_ij[take, 0], e_ij[take, 1]]
 
     # -- the interface ------------------------------------------------------------------------
 
@@ -198,9 +224,16 @@ class CostMapMemory:
         new = np.asarray(cost_map.cost, np.float32)
         old = self._sample(grid, pose)
         old_known = ~np.isnan(old)
-        fused = np.where(old_known, self.blend * new + (1.0 - self.blend) * np.nan_to_num(old), new)
+        w = self._reading_weight
+        if self.near_weight == 1.0:  # every reading weighs the same: the plain blend
+            share, trust = np.float32(self.blend), np.ones(grid.shape, np.float32)
+        else:
+            t_old = np.nan_to_num(self._sample(grid, pose, self._trust), nan=1.0)
+            share = self.blend * w / np.maximum(w, t_old)
+            trust = np.where(old_known, share * w + (1.0 - share) * t_old, w).astype(np.float32)
+        fused = np.where(old_known, share * new + (1.0 - share) * np.nan_to_num(old), new)
         cost = np.where(new_known, fused, np.where(old_known, old, np.float32(1.0))).astype(np.float32)
-        self._write(grid, pose, cost, new_known)
+        self._write(grid, pose, cost, new_known, trust)
         self._pose, self._lethal, self._known = pose.copy(), np.asarray(cost_map.lethal, bool).copy(), new_known | old_known
         if not self.keep_unseen:
             cost = np.where(new_known, cost, np.float32(1.0)).astype(np.float32)

@@ -112,6 +112,11 @@ class RuntimeConfig:
     (:class:`~creste_lab.planning.memory.CostMapMemory`, this weight on the newest), so ground that left the
     camera's field of view, e.g. beside the robot, stays known, as the paper's deployed planner accumulates its
     maps; ``None``: plan on each frame's own map (cells outside its field of view unknown)."""
+    memory_near_weight: float = 0.25
+    """With the memory, a reading of ground closer than the LiDAR's lowest beam reaches
+    (``PipelineConfig.lidar_ground_near_m``, where no return anchors the lift) weighs this much against 1 for the
+    others (``CostMapMemory.near_weight``); 1: every reading weighs the same. 0.25 halves the grass cuts of the
+    held-out closed loop but adds stalls (``docs/runtime.md``, "The map memory")."""
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
@@ -120,6 +125,8 @@ class RuntimeConfig:
             raise ValueError(f"RuntimeConfig.device must be 'cpu' or 'cuda[:N]', got {self.device!r}")
         if self.memory_blend is not None and not 0 < self.memory_blend <= 1:
             raise ValueError(f"RuntimeConfig.memory_blend must be None or in (0, 1], got {self.memory_blend}")
+        if not 0 < self.memory_near_weight <= 1:
+            raise ValueError(f"RuntimeConfig.memory_near_weight must be in (0, 1], got {self.memory_near_weight}")
         if not 0 < self.max_cost <= 1:
             raise ValueError(f"RuntimeConfig.max_cost must be in (0, 1], got {self.max_cost}")
         if not 0 <= self.obstacle_min_m < self.obstacle_max_m:
@@ -237,7 +244,9 @@ class CrestePipeline:
         self.reward_net = None if reward is None else reward.eval().to(self.device)
         self.fov = self.spec.fov_mask()
         self.arcs = make_arcs(navigator.arcs)
-        self.memory = None if config.memory_blend is None else CostMapMemory(config.memory_blend)
+        self.memory = (None if config.memory_blend is None
+                       else CostMapMemory(config.memory_blend, near_m=pipeline.lidar_ground_near_m,
+                                          near_weight=config.memory_near_weight))  # fmt: skip
         """The cost-map memory :meth:`step` fuses into (``None`` without ``memory_blend``)."""
         self._memory_sequence: str | None = None
         cam = pipeline.camera

@@ -134,3 +134,35 @@ def test_keep_unseen_off_averages_only_what_is_in_view():
     np.testing.assert_allclose(out.cost[:, 4:6], 0.4)
     np.testing.assert_array_equal(out.cost[:, :2], 1.0)  # remembered but out of view: not shown
     np.testing.assert_array_equal(mem.at(np.zeros(3)).cost, out.cost)
+
+
+def _one_cell(xy):
+    r, c = G.world_to_index(np.array([xy]))[0][0]
+    seen = np.zeros(G.shape, bool)
+    seen[r, c] = True
+    return seen, (r, c)
+
+
+def test_a_near_reading_barely_moves_a_cell_seen_from_afar():
+    """Seen 1.75 m ahead at 0.8, then from 0.25 m at 0.2; near readings (< 1 m) weigh 0.25: hand-worked share."""
+    mem = CostMapMemory(blend=0.5, near_m=1.0, near_weight=0.25)
+    far, _ = _one_cell((1.75, 0.25))
+    mem.update(_cm(np.where(far, 0.8, 1.0)), np.zeros(3), known=far)
+    near, rc = _one_cell((0.25, 0.25))  # the same world cell after driving 1.5 m
+    out = mem.update(_cm(np.where(near, 0.2, 1.0)), np.array([1.5, 0.0, 0.0]), known=near)
+    share = 0.5 * 0.25 / max(0.25, 1.0)
+    assert out.cost[rc] == pytest.approx(share * 0.2 + (1 - share) * 0.8)  # 0.725; the plain blend gives 0.5
+    # a cell seen only up close takes its reading, and two near readings blend as usual
+    mem2 = CostMapMemory(blend=0.5, near_m=1.0, near_weight=0.25)
+    assert mem2.update(_cm(np.where(near, 0.2, 1.0)), np.zeros(3), known=near).cost[rc] == pytest.approx(0.2)
+    assert mem2.update(_cm(np.where(near, 0.6, 1.0)), np.zeros(3), known=near).cost[rc] == pytest.approx(0.4)
+    # and a far reading of it then counts fully again (trust 0.25 < its weight 1)
+    back, rc_back = _one_cell((1.75, 0.25))
+    out = mem2.update(_cm(np.where(back, 1.0 - 1e-3, 1.0)), np.array([-1.5, 0.0, 0.0]), known=back)
+    assert out.cost[rc_back] == pytest.approx(0.5 * (1.0 - 1e-3) + 0.5 * 0.4, abs=1e-5)
+
+
+def test_near_weights_are_checked():
+    for kw in ({"near_weight": 0.0}, {"near_weight": 1.5}, {"near_m": -1.0}):
+        with pytest.raises(ValueError, match="near_"):
+            CostMapMemory(**kw)

@@ -66,7 +66,9 @@ def test_runner_equals_library_step_by_step(exports, pipe, frames, tmp_path):
     assert rep.processed == len(FRAMES) and not rep.skipped
     outs = _outputs(tmp_path)
     prev = None
-    memory = CostMapMemory(pipe.config.memory_blend) if pipe.config.memory_blend is not None else None
+    memory = (CostMapMemory(pipe.config.memory_blend, near_m=pipe.pipeline.lidar_ground_near_m,
+                            near_weight=pipe.config.memory_near_weight)
+              if pipe.config.memory_blend is not None else None)  # fmt: skip
     for fr in frames:
         rgb = torch.from_numpy(fr.image_rgb).permute(2, 0, 1)[None].float() / 255.0
         depth = torch.from_numpy(sparse_depth_image(fr))[None, None]
@@ -316,6 +318,8 @@ def test_sensor_loop_cost_remembers_what_left_the_field_of_view(pipe, monkeypatc
 def test_runtime_config_memory_blend_is_checked():
     with pytest.raises(ValueError, match="memory_blend"):
         RuntimeConfig(memory_blend=1.5)
+    with pytest.raises(ValueError, match="memory_near_weight"):
+        RuntimeConfig(memory_near_weight=0.0)
 
 
 def test_live_source_matches_the_generator():
