@@ -148,7 +148,7 @@ class CostMapMemory:
         self._grid, self._cost = grid, np.full((n, n), np.nan, np.float32)
         self._trust = np.ones((n, n), np.float32)
         self._centres = grid.cell_centres().reshape(-1, 2)
-        near = np.hypot(*grid.cell_centres().transpose(2, 0, 1)) < self.near_m
+        near = (np.hypot(*self._centres.T) < self.near_m).reshape(grid.shape)
         self._reading_weight = np.where(near, np.float32(self.near_weight), np.float32(1.0)).astype(np.float32)
         self._origin = np.floor((pose[:2] - 0.5 * n * res) / res) * res
 
@@ -172,14 +172,22 @@ class CostMapMemory:
         n = self._cost.shape[0]
         return ij, (ij >= 0).all(-1) & (ij < n).all(-1)
 
-    def _sample(self, grid: BevGrid, pose: np.ndarray, raster: np.ndarray | None = None) -> np.ndarray:
-        """(H, W) the cost raster (or ``raster``) at the ego cells' centres seen from ``pose`` (NaN outside it)."""
-        assert self._cost is not None
-        src = self._cost if raster is None else raster
-        ij, inside = self._raster_index(ego_to_world(pose, self._centres))
+    def _lookup(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Raster indices of the ego cells' centres seen from ``pose`` and which of them lie inside the raster."""
+        return self._raster_index(ego_to_world(pose, self._centres))
+
+    @staticmethod
+    def _read(raster: np.ndarray, lookup: tuple[np.ndarray, np.ndarray], shape: tuple[int, int]) -> np.ndarray:
+        """(H, W) ``raster`` at a :meth:`_lookup`'s cells (NaN outside the raster)."""
+        ij, inside = lookup
         out = np.full(len(ij), np.nan, np.float32)
-        out[inside] = src[ij[inside, 0], ij[inside, 1]]
-        return out.reshape(grid.shape)
+        out[inside] = raster[ij[inside, 0], ij[inside, 1]]
+        return out.reshape(shape)
+
+    def _sample(self, grid: BevGrid, pose: np.ndarray) -> np.ndarray:
+        """(H, W) the cost raster at the ego cells' centres seen from ``pose`` (NaN where unknown)."""
+        assert self._cost is not None
+        return self._read(self._cost, self._lookup(pose), grid.shape)
 
     def _write(self, grid: BevGrid, pose: np.ndarray, values: np.ndarray, known: np.ndarray,
                trust: np.ndarray) -> None:  # fmt: skip
@@ -222,13 +230,15 @@ class CostMapMemory:
             self._start(grid, pose)
         self._recentre(pose)
         new = np.asarray(cost_map.cost, np.float32)
-        old = self._sample(grid, pose)
+        assert self._cost is not None
+        look = self._lookup(pose)  # one lookup for the cost and the trust
+        old = self._read(self._cost, look, grid.shape)
         old_known = ~np.isnan(old)
         w = self._reading_weight
         if self.near_weight == 1.0:  # every reading weighs the same: the plain blend
             share, trust = np.float32(self.blend), np.ones(grid.shape, np.float32)
         else:
-            t_old = np.nan_to_num(self._sample(grid, pose, self._trust), nan=1.0)
+            t_old = np.nan_to_num(self._read(self._trust, look, grid.shape), nan=1.0)
             share = self.blend * w / np.maximum(w, t_old)
             trust = np.where(old_known, share * w + (1.0 - share) * t_old, w).astype(np.float32)
         fused = np.where(old_known, share * new + (1.0 - share) * np.nan_to_num(old), new)
