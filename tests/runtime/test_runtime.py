@@ -406,3 +406,22 @@ def test_a_reward_checkpoint_records_its_grid_and_the_pipeline_refuses_another(e
     save_checkpoint(reward, tmp_path / "other", grid=other)
     with pytest.raises(ValueError, match="trained on the grid .* but this pipeline's reward grid"):
         CrestePipeline.from_exports(exports[0], tmp_path / "other", RuntimeConfig(precision="fp32"))
+
+
+def test_the_commands_default_to_the_runtimes_memory_settings():
+    """`evaluate`, `creste-lab run` and the benchmark's chain repeat RuntimeConfig's memory defaults (they import the
+    runtime lazily); they must not drift from it."""
+    import dataclasses
+    import inspect
+
+    from creste_lab.commands.runtime import run
+    from creste_lab.eval.commands import SensorChain, evaluate
+
+    rc = RuntimeConfig()
+    chain = {f.name: f.default for f in dataclasses.fields(SensorChain)}
+    assert (chain["memory_blend"], chain["memory_near_weight"]) == (rc.memory_blend, rc.memory_near_weight)
+    ev = inspect.signature(evaluate).parameters
+    assert (ev["runtime_memory_blend"].default, ev["runtime_memory_near_weight"].default) == (rc.memory_blend,
+                                                                                           rc.memory_near_weight)
+    rn = inspect.signature(run).parameters
+    assert (rn["memory_blend"].default, rn["memory_near_weight"].default) == (rc.memory_blend, rc.memory_near_weight)
