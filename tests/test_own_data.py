@@ -40,13 +40,19 @@ def _imported_modules(path: Path) -> set[str]:
     return names
 
 
-def test_core_stages_never_import_the_simulator():
+def _stage_files_importing(packages: tuple[str, ...]) -> dict[str, list[str]]:
+    """Core-stage files that import any of ``packages`` (or their sub-modules): file → the modules it names."""
     offenders = {}
     for stage in CORE:
         for f in sorted((PACKAGE / stage).rglob("*.py")):
-            bad = sorted(m for m in _imported_modules(f) if m == "creste_lab.sim" or m.startswith("creste_lab.sim."))
+            bad = sorted(m for m in _imported_modules(f) if any(m == p or m.startswith(p + ".") for p in packages))
             if bad:
                 offenders[f.relative_to(PACKAGE).as_posix()] = bad
+    return offenders
+
+
+def test_core_stages_never_import_the_simulator():
+    offenders = _stage_files_importing(("creste_lab.sim",))
     assert not offenders, f"core stages import the simulator: {offenders}"
     # and the text, as a reader greps it
     text = [f for s in CORE for f in (PACKAGE / s).rglob("*.py") if "creste_lab.sim" in f.read_text()]
@@ -56,12 +62,7 @@ def test_core_stages_never_import_the_simulator():
 def test_core_stages_never_import_the_layers_above_them():
     """Nor the benchmark, the figures, the demo or the commands (docs/conventions.md, "How the package is layered")."""
     above = ("creste_lab.eval", "creste_lab.viz", "creste_lab.demo", "creste_lab.cli", "creste_lab.commands")
-    offenders = {}
-    for stage in CORE:
-        for f in sorted((PACKAGE / stage).rglob("*.py")):
-            bad = sorted(m for m in _imported_modules(f) if any(m == a or m.startswith(a + ".") for a in above))
-            if bad:
-                offenders[f.relative_to(PACKAGE).as_posix()] = bad
+    offenders = _stage_files_importing(above)
     assert not offenders, f"core stages import the layers above them: {offenders}"
     assert "creste_lab.sim.generate" in _imported_modules(PACKAGE / "demo.py")  # the scan sees lazy imports
 
