@@ -329,7 +329,8 @@ def _mission_stage(root: Path, seq: str, pipe, out: Path, length_m: float, figs:
         summary.update({f"mission.{tag}.interventions": float(m.interventions), f"mission.{tag}.NIR": m.nir,
                         f"mission.{tag}.pct_S": m.pct_subgoals, f"mission.{tag}.AST_s": m.ast_s,
                         f"mission.{tag}.distance_m": m.distance_m, f"mission.{tag}.seconds": time.perf_counter() - t0})  # fmt: skip
-        plot_mission_map(ax, drive.world, mlog, title=f"{name}: {m.interventions} interventions, %S {m.pct_subgoals:.0f}")
+        noun = "intervention" if m.interventions == 1 else "interventions"
+        plot_mission_map(ax, drive.world, mlog, title=f"{name}: {m.interventions} {noun}, %S {m.pct_subgoals:.0f}")
         if isinstance(src, SensorLoopCost):
             summary["mission.creste.perceptions"] = float(len(src.latency_ms))
             summary["mission.creste.render_ms_median"] = float(np.median([r["render"] for r in src.latency_ms]))
