@@ -30,7 +30,7 @@ One :meth:`Navigator.step` per control tick (10 Hz), headless, no I/O. The piece
 
    Special cases (the ``mode`` of :class:`NavCommand`): ``"rotate"``: the carrot lies more than
    ``rotate_in_place_deg`` off the heading (e.g. after overshooting a corner): brake, then turn in
-   place towards it (a skid-steer robot can); ``"blocked"``: no arc is feasible: brake to a stop
+   place towards it (a skid-steer robot can) until it lies within ``rotate_exit_deg``; ``"blocked"``: no arc is feasible: brake to a stop
    and wait (the operator decides); ``"arrived"``: the last subgoal is current and the GPS fix is
    within ``arrive_radius_m`` of the goal: brake to a stop.
 
@@ -370,6 +370,11 @@ class NavigatorConfig:
     """|ω| limit, rad/s: on tight arcs the speed is capped at ``max_angular_speed / |κ|``."""
     rotate_in_place_deg: float = 110.0
     """A carrot more than this off the heading makes the robot stop and turn in place towards it."""
+    rotate_exit_deg: float | None = 30.0
+    """Once turning in place, keep turning until the carrot is within this of the heading (hysteresis); ``None``:
+    stop turning as soon as it is within ``rotate_in_place_deg``. Without it a robot whose cheapest arcs lead away
+    from a carrot just past ``rotate_in_place_deg`` dithers at that boundary (turn towards it, arc away, turn back) at
+    walking pace for tens of seconds."""
     rotate_speed_rps: float = 0.8
     """Turn-in-place rate, rad/s."""
     arrive_radius_m: float = 2.0
@@ -388,6 +393,9 @@ class NavigatorConfig:
                 raise ValueError(f"NavigatorConfig.{name} must be > 0, got {getattr(self, name)}")
         if not 0 < self.rotate_in_place_deg <= 180:
             raise ValueError(f"NavigatorConfig.rotate_in_place_deg must be in (0, 180], got {self.rotate_in_place_deg}")
+        if self.rotate_exit_deg is not None and not 0 < self.rotate_exit_deg <= self.rotate_in_place_deg:
+            raise ValueError(f"NavigatorConfig.rotate_exit_deg must be None or in (0, rotate_in_place_deg = "
+                             f"{self.rotate_in_place_deg}], got {self.rotate_exit_deg}")  # fmt: skip
 
 
 _DEFAULTS = NavigatorConfig()
@@ -449,6 +457,7 @@ def plan_step(
     goal_distance_m: float | None = None,
     arcs: ArcSet | None = None,
     config: NavigatorConfig = _DEFAULTS,
+    rotating: bool = False,
 ) -> NavCommand:
     """One local-planning step: score the arcs, pick the best feasible one, choose the speed.
 
@@ -460,6 +469,8 @@ def plan_step(
             stops there), else ``None``.
         arcs: the arc fan (default: :func:`~creste_lab.planning.arcs.make_arcs` of ``config.arcs``).
         config: the navigator config.
+        rotating: whether the last command turned in place (with ``config.rotate_exit_deg`` the turn then goes on
+            until the carrot is within that angle).
 
     Returns:
         The :class:`NavCommand` (mode ``"arc"``, ``"rotate"`` or ``"blocked"``).
@@ -469,7 +480,8 @@ def plan_step(
     if not (math.isfinite(v_now) and v_now >= 0):
         raise ValueError(f"plan_step: v_now must be finite and >= 0, got {v_now}")
     bearing = math.atan2(c[1], c[0]) if np.hypot(*c) > 1e-9 else 0.0
-    if abs(bearing) > math.radians(config.rotate_in_place_deg):
+    limit = config.rotate_exit_deg if rotating and config.rotate_exit_deg is not None else config.rotate_in_place_deg
+    if abs(bearing) > math.radians(limit):
         v = _brake(v_now, sp)
         w = math.copysign(config.rotate_speed_rps, bearing) if v == 0.0 else 0.0
         return NavCommand(v, w, "rotate", None, 0.0, c)
@@ -517,8 +529,9 @@ class NavObservation:
 class Navigator:
     """Perception → cost map → arcs → speed → (v, ω), one :meth:`step` per tick.
 
-    State: the :class:`~creste_lab.planning.global_planner.SubgoalTracker` (monotone subgoal index).
-    Everything else is recomputed each tick from the observation.
+    State: the :class:`~creste_lab.planning.global_planner.SubgoalTracker` (monotone subgoal index) and whether the
+    last command turned in place (``NavigatorConfig.rotate_exit_deg``). Everything else is recomputed each tick from
+    the observation.
     """
 
     def __init__(
@@ -534,6 +547,7 @@ class Navigator:
         self.arcs = make_arcs(config.arcs)
         self.last_cost_map: CostMap | None = None
         """The cost map of the last :meth:`step` (for plots and replays)."""
+        self._rotating = False
 
     @property
     def subgoal_index(self) -> int:
@@ -557,13 +571,14 @@ class Navigator:
         goal_d = float(np.linalg.norm(self.tracker.goal - gps)) if last else None
         c = carrot(gps, obs.yaw_rad, self.tracker.current, gcfg.carrot_radius_m)
         if last and goal_d is not None and goal_d <= self.config.arrive_radius_m:
+            self._rotating = False
             cmd = NavCommand(_brake(obs.speed_mps, sp), 0.0, "arrived", None, 0.0, c, subgoal_index=idx)
             return cmd
         cm = self.cost_source(obs.frame)
         self.last_cost_map = cm
-        cmd = plan_step(
-            cm, c, max(float(obs.speed_mps), 0.0), goal_distance_m=goal_d, arcs=self.arcs, config=self.config
-        )
+        cmd = plan_step(cm, c, max(float(obs.speed_mps), 0.0), goal_distance_m=goal_d, arcs=self.arcs,
+                        config=self.config, rotating=self._rotating)  # fmt: skip
+        self._rotating = cmd.mode == "rotate"
         return NavCommand(
             cmd.v_mps, cmd.omega_rps, cmd.mode, cmd.arc_index, cmd.curvature_m_inv, cmd.carrot_xy, cmd.scores, idx
         )

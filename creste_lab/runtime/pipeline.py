@@ -249,6 +249,7 @@ class CrestePipeline:
                                           near_weight=config.memory_near_weight))  # fmt: skip
         """The cost-map memory :meth:`step` fuses into (``None`` without ``memory_blend``)."""
         self._memory_sequence: str | None = None
+        self._rotating = False
         cam = pipeline.camera
         self._rgb = torch.zeros(1, 3, cam.height_px, cam.width_px, device=self.device)
         self._depth = torch.zeros(1, 1, cam.height_px, cam.width_px, device=self.device)
@@ -404,14 +405,18 @@ class CrestePipeline:
         return self.memory.update(cost_map, pose, known=self.fov)
 
     def reset_memory(self) -> None:
-        """Forget the remembered cost maps (a new drive; :meth:`step` does it when the sequence changes)."""
+        """Forget the remembered cost maps and the turn in place (a new drive; :meth:`step` does it when the sequence
+        changes)."""
         if self.memory is not None:
             self.memory.reset()
         self._memory_sequence = None
+        self._rotating = False
 
-    def plan(self, cost_map: CostMap, carrot_xy: np.ndarray, v_now: float, goal_distance_m: float | None = None) -> NavCommand:
-        """The arc and the speed."""
-        return plan_step(cost_map, carrot_xy, v_now, goal_distance_m=goal_distance_m, arcs=self.arcs, config=self.navigator)
+    def plan(self, cost_map: CostMap, carrot_xy: np.ndarray, v_now: float, goal_distance_m: float | None = None,
+             rotating: bool = False) -> NavCommand:  # fmt: skip
+        """The arc and the speed (``rotating``: the last command turned in place, see ``plan_step``)."""
+        return plan_step(cost_map, carrot_xy, v_now, goal_distance_m=goal_distance_m, arcs=self.arcs, config=self.navigator,
+                         rotating=rotating)  # fmt: skip
 
     def perceive_cost(self, frame: SensorFrame) -> tuple[np.ndarray, CostMap, dict[str, float]]:
         """The stages up to the cost map: ``(reward, cost map, {stage: ms})`` for preprocess … cost.
@@ -450,7 +455,8 @@ class CrestePipeline:
                 self.reset_memory()
                 self._memory_sequence = frame.sequence
             cm = self.fuse(cm, frame_pose(frame.T_world_lidar))
-            cmd = self.plan(cm, carrot, max(float(v_now), 0.0), goal_distance_m)
+            cmd = self.plan(cm, carrot, max(float(v_now), 0.0), goal_distance_m, rotating=self._rotating)
+            self._rotating = cmd.mode == "rotate"
         else:
             log.warning("%s/%s: %s; stop command", frame.sequence, frame.frame, fault)
             cmd = NavCommand(0.0, 0.0, "stop", None, 0.0, carrot)

@@ -138,6 +138,24 @@ class TestPlanStep:
         cmd = plan_step(_free(), np.array([-4.0, 1.0]), 0.0)
         assert cmd.mode == "rotate" and cmd.v_mps == 0.0 and cmd.omega_rps > 0  # then turn left (carrot on the left)
 
+    def test_turn_in_place_goes_on_until_the_carrot_is_ahead(self):
+        # a carrot 100° to the left: inside rotate_in_place_deg (110°), so a robot not turning takes an arc ...
+        c100 = 4.0 * np.array([math.cos(math.radians(100)), math.sin(math.radians(100))])
+        assert plan_step(_free(), c100, 0.0).mode == "arc"
+        # ... while one already turning goes on turning towards it, until it lies within rotate_exit_deg (30°)
+        cmd = plan_step(_free(), c100, 0.0, rotating=True)
+        assert cmd.mode == "rotate" and cmd.omega_rps > 0
+        c20 = 4.0 * np.array([math.cos(math.radians(20)), math.sin(math.radians(20))])
+        assert plan_step(_free(), c20, 0.0, rotating=True).mode == "arc"
+        # rotate_exit_deg = None: no hysteresis (the turn stops at rotate_in_place_deg)
+        assert plan_step(_free(), c100, 0.0, rotating=True, config=NavigatorConfig(rotate_exit_deg=None)).mode == "arc"
+
+    def test_rotate_exit_is_validated(self):
+        with pytest.raises(ValueError, match="rotate_exit_deg"):
+            NavigatorConfig(rotate_exit_deg=120.0)
+        with pytest.raises(ValueError, match="rotate_exit_deg"):
+            NavigatorConfig(rotate_exit_deg=0.0)
+
     def test_stops_at_the_goal(self):
         cmd = plan_step(_free(), np.array([0.3, 0.0]), 1.0, goal_distance_m=0.3)
         assert cmd.v_mps < 1.0 and cmd.v_mps == pytest.approx(next_speed(0.3, 1.0))
@@ -160,6 +178,21 @@ class TestNavigator:
             pose = pose + np.array([v * 0.1 * math.cos(pose[2]), v * 0.1 * math.sin(pose[2]), cmd.omega_rps * 0.1])
         assert np.all(np.diff(seen) >= 0) and seen[-1] == 2
         assert np.linalg.norm(pose[:2] - subgoals[-1]) < 3.5
+
+    def test_the_navigator_keeps_turning_until_it_faces_the_carrot(self):
+        # the robot faces north; its subgoal lies south-east: 135° to its right, beyond rotate_in_place_deg
+        nav = Navigator(lambda frame: _free(), np.array([[10.0, -10.0], [20.0, -20.0]]))
+        yaw, modes = math.radians(90.0), []
+        for k in range(60):
+            cmd = nav.step(NavObservation(0.1 * k, np.zeros(2), yaw, 0.0))
+            modes.append(cmd.mode)
+            if cmd.mode != "rotate":
+                break
+            yaw += cmd.omega_rps * 0.1
+        bearing = math.degrees(-math.pi / 4 - yaw)
+        # it turned right past 110° without stopping there, and took an arc only once within 30°
+        assert modes[0] == "rotate" and modes[-1] == "arc" and set(modes[:-1]) == {"rotate"}
+        assert abs(bearing) <= 30.0 and len(modes) > 12
 
     def test_calls_the_cost_source_with_the_frame(self):
         frames = []

@@ -65,7 +65,7 @@ def test_runner_equals_library_step_by_step(exports, pipe, frames, tmp_path):
     rep = run_stream(iter(frames), pipe, tmp_path, guidance=guide, progress=False)
     assert rep.processed == len(FRAMES) and not rep.skipped
     outs = _outputs(tmp_path)
-    prev = None
+    prev, rotating = None, False
     memory = (CostMapMemory(pipe.config.memory_blend, near_m=pipe.pipeline.lidar_ground_near_m,
                             near_weight=pipe.config.memory_near_weight)
               if pipe.config.memory_blend is not None else None)  # fmt: skip
@@ -87,7 +87,8 @@ def test_runner_equals_library_step_by_step(exports, pipe, frames, tmp_path):
         np.testing.assert_allclose(o["reward"], r, rtol=1e-5, atol=1e-6)
         carrot, _ = guide.carrot(fr.T_world_lidar)
         v = 0.0 if prev is None else float(np.linalg.norm(fr.T_world_lidar[:2, 3] - prev.T_world_lidar[:2, 3]) / (fr.timestamp_s - prev.timestamp_s))
-        cmd = plan_step(cm, carrot, v, arcs=pipe.arcs, config=pipe.navigator)
+        cmd = plan_step(cm, carrot, v, arcs=pipe.arcs, config=pipe.navigator, rotating=rotating)
+        rotating = cmd.mode == "rotate"
         assert int(o["arc_index"]) == (-1 if cmd.arc_index is None else cmd.arc_index)
         assert math.isclose(float(o["v_mps"]), cmd.v_mps, abs_tol=1e-12)
         prev = fr
