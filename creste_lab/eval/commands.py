@@ -160,6 +160,10 @@ class EvaluationResult:
     ran: what the counterfactuals add in closed loop."""
 
 
+_ROTATE_EXIT_DEG = NavigatorConfig().rotate_exit_deg
+"""The navigator's default turn-in-place exit angle (``evaluate`` and ``run_comparison`` repeat it)."""
+
+
 def _resolve(spec: str) -> Callable[[Path], RewardModel]:
     mod, _, attr = spec.partition(":")
     try:
@@ -530,6 +534,7 @@ def evaluate(
     preset: str = "lab",
     goal_weight: float | None = None,
     preemptive_operator: bool = False,
+    rotate_exit_deg: float | None = _ROTATE_EXIT_DEG,
     workers: int = 2,
     n_boot: int = 2000,
     reward_checkpoint: Path | None = None,
@@ -568,6 +573,9 @@ def evaluate(
         preset: Preset whose BEV grid the navigator plans on and whose LiDAR is rendered ('lab' or 'paper').
         goal_weight: Arc planner goal weight per metre for every method (default: ArcPlannerConfig's).
         preemptive_operator: The operator also intervenes before the chosen arc enters the road or a lethal cell.
+        rotate_exit_deg: Every method's turn in place goes on until the carrot is within this of the heading
+            (``NavigatorConfig.rotate_exit_deg``); None: it stops at ``rotate_in_place_deg`` (the navigator before
+            2026-12-24, which the closed-loop tables measured until then).
         workers: Processes the runs are spread over (1: in this process).
         n_boot: Bootstrap draws of the intervals.
         reward_checkpoint: Checkpoint of CREStE (trained with counterfactuals).
@@ -625,7 +633,8 @@ def evaluate(
         out, areas=areas, methods=methods, seed=seed, seeds=seeds, missions_per_area=missions_per_area,
         mission_length_m=mission_length_m, long_mission=long_mission, long_mission_min_m=long_mission_min_m,
         long_mission_seeds=long_mission_seeds, world_resolution_m=world_resolution_m, preset=tree,
-        goal_weight=goal_weight, preemptive_operator=preemptive_operator, workers=workers, n_boot=n_boot,
+        goal_weight=goal_weight, preemptive_operator=preemptive_operator, rotate_exit_deg=rotate_exit_deg,
+        workers=workers, n_boot=n_boot,
         reward_models=models, figures=figures, replays=replays,
     )  # fmt: skip
 
@@ -646,6 +655,7 @@ def run_comparison(
     preset: str | PresetConfig = "lab",
     goal_weight: float | None = None,
     preemptive_operator: bool = False,
+    rotate_exit_deg: float | None = _ROTATE_EXIT_DEG,
     workers: int = 1,
     n_boot: int = 2000,
     sensor: SensorGeometryConfig | None = None,
@@ -658,7 +668,7 @@ def run_comparison(
 
     ``creste_sensors`` takes a :class:`SensorChain` (``{"creste_sensors": chain}``). Methods ``creste`` /
     ``creste_nocf`` missing from ``reward_models`` are reported as "n/a". With
-    ``mission_config`` given, ``goal_weight`` and ``preemptive_operator`` are not applied to it.
+    ``mission_config`` given, ``goal_weight``, ``preemptive_operator`` and ``rotate_exit_deg`` are not applied to it.
     ``preset`` is a name or a :class:`~creste_lab.presets.PresetConfig`: the navigator plans on its
     ``pipeline.bev`` grid with its ``pipeline.rig.footprint_radius_m`` (also applied to a given ``mission_config``,
     :func:`~creste_lab.planning.navigator.navigator_for_rig`); the LiDAR rendered is ``sensor``'s preset (default:
@@ -671,7 +681,8 @@ def run_comparison(
         out_dir, areas=areas, methods=methods, seed=seed, seeds=seeds, missions_per_area=missions_per_area,
         mission_length_m=mission_length_m, long_mission=long_mission, long_mission_min_m=long_mission_min_m,
         long_mission_seeds=long_mission_seeds, world_resolution_m=world_resolution_m, preset=preset,
-        goal_weight=goal_weight, preemptive_operator=preemptive_operator, sensor=sensor, mission_config=mission_config,
+        goal_weight=goal_weight, preemptive_operator=preemptive_operator, rotate_exit_deg=rotate_exit_deg, sensor=sensor,
+        mission_config=mission_config,
         reward_models=reward_models,
     )  # fmt: skip
     log.info("evaluate: %d runs (%d scopes, methods %s) on %d worker(s)", len(plan.runs), len(plan.scopes),
@@ -755,6 +766,7 @@ def _plan_comparison(
     preset: str | PresetConfig,
     goal_weight: float | None,
     preemptive_operator: bool,
+    rotate_exit_deg: float | None,
     sensor: SensorGeometryConfig | None,
     mission_config: MissionConfig | None,
     reward_models: Mapping[str, RewardModel | SensorChain] | None,
@@ -770,7 +782,7 @@ def _plan_comparison(
     else:
         long_min = long_mission_min_m
     if mission_config is None:
-        mission_config = _default_mission_config(goal_weight, preemptive_operator)
+        mission_config = _default_mission_config(goal_weight, preemptive_operator, rotate_exit_deg)
     mission_config = replace(mission_config, navigator=navigator_for_rig(pipeline.rig, mission_config.navigator))
     sensor = sensor or SensorGeometryConfig(preset=pipeline.name)
     setup = _Setup(seed, world_resolution_m, pipeline, mission_config, sensor)
@@ -790,9 +802,11 @@ def _plan_comparison(
     )  # fmt: skip
 
 
-def _default_mission_config(goal_weight: float | None, preemptive_operator: bool) -> MissionConfig:
-    """The default mission config, with the arc planner's ``goal_weight`` when given and the operator's preemption."""
-    nav = NavigatorConfig()
+def _default_mission_config(goal_weight: float | None, preemptive_operator: bool,
+                            rotate_exit_deg: float | None = _ROTATE_EXIT_DEG) -> MissionConfig:  # fmt: skip
+    """The default mission config, with the arc planner's ``goal_weight`` when given, the turn in place's
+    ``rotate_exit_deg`` and the operator's preemption."""
+    nav = NavigatorConfig(rotate_exit_deg=rotate_exit_deg)
     if goal_weight is not None:
         nav = replace(nav, arcs=replace(ArcPlannerConfig(), goal_weight=float(goal_weight)))
     return MissionConfig(navigator=nav, operator=OperatorConfig(preemptive=preemptive_operator))
@@ -1014,6 +1028,7 @@ def _write_summary(
         "preset": setup.pipeline.name, "workers": workers,
         "goal_weight": setup.mission.navigator.arcs.goal_weight,
         "preemptive_operator": setup.mission.operator.preemptive,
+        "rotate_exit_deg": setup.mission.navigator.rotate_exit_deg,
         "sensor_geometry": {k: getattr(setup.sensor, k) for k in setup.sensor.__dataclass_fields__},
         "run_wall_s_by_scope": driven.run_wall, "run_cpu_s_by_scope": run_cpu, "run_cpu_s": sum(run_cpu.values()),
         "runs_wall_s": driven.runs_wall_s, "wall_s": wall,
