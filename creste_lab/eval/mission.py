@@ -53,8 +53,10 @@ no agent within 1 m) within ``reset_search_m`` of the route there, trying furthe
 0.5 m if none is found. The carried distance does not count as distance driven.
 
 **Evaluation subgoals**: the route split into ``ceil(L / eval_spacing_m)`` equal stretches; subgoal
-``k`` (station ``s_k``, the last is the goal) is reached when the progress passes ``s_k − reach_tol_m``
-(the goal: when the robot is also within ``goal_radius_m`` of it). The mission ends at the goal or
+``k`` (station ``s_k``, the last is the goal) is reached when the progress passes ``s_k − reach_tol_m``;
+the goal, when the robot is within ``goal_radius_m`` of it and the progress within the same radius of the
+route's end (a robot the navigator stops, by its GPS fix, 1.5 m short of the goal has arrived; the progress
+guard keeps a route that passes near its own end from counting it early). The mission ends at the goal or
 after ``time_factor × L / v_max + time_margin_s``.
 """
 
@@ -192,7 +194,8 @@ class MissionConfig:
     reach_tol_m: float = 1.0
     """A subgoal counts as reached once the progress is within this of its station, metres."""
     goal_radius_m: float = 3.0
-    """The goal is reached within this true distance, metres."""
+    """The goal is reached within this true distance, metres, once the progress is within it of the route's end
+    (the navigator stops within ``NavigatorConfig.arrive_radius_m`` of its GPS fix)."""
     lateral_m: float = 8.0
     """Progress only counts while the robot is within this of the route, metres."""
     time_factor: float = 4.0
@@ -1021,9 +1024,12 @@ class _Stations:
         self.reach_tol_m, self.goal_radius_m = config.reach_tol_m, config.goal_radius_m
 
     def mark(self, progress_m: float, pose: np.ndarray, t_s: float, *, by_reset: bool = False) -> None:
-        """Mark the unreached subgoals ``progress_m`` passes (the goal only within its radius of ``pose``) reached."""
-        hit = (self.s_m - self.reach_tol_m <= progress_m) & np.isnan(self.reached_t)
-        hit[-1] &= bool(np.hypot(*(pose[:2] - self.goal)) <= self.goal_radius_m)
+        """Mark the unreached subgoals ``progress_m`` passes reached; the goal once ``pose`` is within its radius
+        and the progress within the same radius of the route's end."""
+        hit = self.s_m - self.reach_tol_m <= progress_m
+        hit[-1] = (self.s_m[-1] - max(self.reach_tol_m, self.goal_radius_m) <= progress_m
+                   and bool(np.hypot(*(pose[:2] - self.goal)) <= self.goal_radius_m))  # fmt: skip
+        hit &= np.isnan(self.reached_t)
         self.reached_t[hit] = t_s
         if by_reset:
             self.by_reset[hit] = True

@@ -145,6 +145,29 @@ class TestOperatorRules:
         assert op.check(6.5, np.array([10.0, 16.5, 0.0]), 1.0, "arc", 13.0, 0.1) == ("road", "ROAD")
 
 
+class TestGoal:
+    def test_a_robot_stopped_short_of_the_goal_within_its_radius_has_arrived(self):
+        from creste_lab.eval.mission import _Stations
+
+        route = RouteProgress(ROUTE)  # 53 m along y = 11.5, the goal at (55, 11.5)
+        st = _Stations(route, MissionConfig())  # goal radius 3 m, subgoal tolerance 1 m
+        st.mark(50.5, np.array([52.5, 11.5, 0.0]), 1.0)  # 2.5 m short: the navigator stopped by its GPS fix
+        assert st.goal_reached and st.reached_t[-1] == 1.0
+
+    def test_the_goal_needs_both_the_distance_and_the_progress(self):
+        from creste_lab.eval.mission import _Stations
+
+        st = _Stations(RouteProgress(ROUTE), MissionConfig())
+        st.mark(49.5, np.array([51.5, 11.5, 0.0]), 1.0)  # 3.5 m short
+        assert not st.goal_reached
+        st.mark(53.0, np.array([55.0, 15.0, 0.0]), 2.0)  # at the end's station, but 3.5 m off the goal
+        assert not st.goal_reached
+        st.mark(10.0, np.array([55.0, 12.0, 0.0]), 3.0)  # beside the goal with the progress far back: not yet
+        assert not st.goal_reached
+        st.mark(50.2, np.array([53.0, 12.0, 0.0]), 4.0)
+        assert st.goal_reached and st.reached_t[-1] == 4.0
+
+
 class TestClosedLoop:
     def test_oracle_drives_the_street_without_intervention(self, street, tmp_path):
         mission = mission_from_route("street_0", ROUTE)
