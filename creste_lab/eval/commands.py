@@ -803,7 +803,7 @@ def _plan_comparison(
 
 
 def _default_mission_config(goal_weight: float | None, preemptive_operator: bool,
-                            rotate_exit_deg: float | None = _ROTATE_EXIT_DEG) -> MissionConfig:  # fmt: skip
+                            rotate_exit_deg: float | None) -> MissionConfig:  # fmt: skip
     """The default mission config, with the arc planner's ``goal_weight`` when given, the turn in place's
     ``rotate_exit_deg`` and the operator's preemption."""
     nav = NavigatorConfig(rotate_exit_deg=rotate_exit_deg)

@@ -456,9 +456,9 @@ class CrestePipeline:
                 self._memory_sequence = frame.sequence
             cm = self.fuse(cm, frame_pose(frame.T_world_lidar))
             cmd = self.plan(cm, carrot, max(float(v_now), 0.0), goal_distance_m, rotating=self._rotating)
-            self._rotating = cmd.mode == "rotate"
         else:
             log.warning("%s/%s: %s; stop command", frame.sequence, frame.frame, fault)
             cmd = NavCommand(0.0, 0.0, "stop", None, 0.0, carrot)
+        self._rotating = cmd.mode == "rotate"  # a stop command ends a turn in place too
         lat["plan"] = (time.perf_counter() - t0) * 1e3
         return FrameResult(frame.sequence, frame.frame, frame.timestamp_s, r.astype(np.float32), cm, cmd, lat, fault)

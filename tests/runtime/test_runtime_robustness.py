@@ -39,6 +39,8 @@ def test_non_finite_model_output_stops(exports, frames, tmp_path, caplog, part):
     assert (c.mode, c.v_mps, c.omega_rps, c.arc_index) == ("stop", 0.0, 0.0, None)
     assert res.fault is not None and "non-finite model output" in res.fault and "reward cells" in res.fault
     assert any("non-finite" in r.getMessage() and "stop" in r.getMessage() for r in caplog.records)
+    pipe._rotating = True  # a turn in place under way ends with the stop command
+    assert pipe.step(frames[0]).command.mode == "stop" and not pipe._rotating
     rep = run_stream(iter(frames), pipe, tmp_path, progress=False)
     report = json.loads((tmp_path / "report.json").read_text())
     assert rep.processed == 2 and [f["frame"] for f in report["faults"]] == [0, 1]
