@@ -35,7 +35,7 @@ from creste_lab.reward.active import phase1_irl, run_active_learning
 from creste_lab.reward.annotations import AnnotationStore
 from creste_lab.reward.annotator import WorldAnnotator
 from creste_lab.reward.config import get_reward_preset, reward_grid
-from creste_lab.reward.evaluate import cost_ranking, evaluate_reward, oracle_reward
+from creste_lab.reward.evaluate import cost_ranking, evaluate_reward, oracle_reward, planner_class_cost
 from creste_lab.reward.msfcn import MultiScaleFCN
 from creste_lab.reward.train import load_checkpoint, predict_reward, train_reward_model
 from creste_lab.sim.areas import area_names
@@ -52,13 +52,22 @@ def _cpu() -> str:
     return platform.processor() or "unknown"
 
 
-def _score(reward: torch.Tensor, held, cfg, anns) -> dict:
+def _score(reward: torch.Tensor, held, cfg, anns, calibration: tuple[float, float] | None = None) -> dict:
     rk = cost_ranking(reward, held, cached_world)
     ev = evaluate_reward(reward, held, cfg.irl, cached_world, annotations=anns)
-    return {"within": rk.within_frame, "pooled": rk.pooled, "pairs": rk.per_pair, "group_cost": rk.group_mean_cost,
-            "cf_acc": ev.cf_ranking_accuracy, "cf_surface": ev.cf_surface_accuracy, "cf_surface_pairs": ev.cf_surface_pairs,
-            "cf_between": ev.cf_between_accuracy, "cf_between_pairs": ev.cf_between_pairs,
-            "match": ev.expert_match_rate, "regret": ev.mean_regret, "lethal": ev.lethal_rate}  # fmt: skip
+    out = {"within": rk.within_frame, "pooled": rk.pooled, "pairs": rk.per_pair, "group_cost": rk.group_mean_cost,
+           "cf_acc": ev.cf_ranking_accuracy, "cf_surface": ev.cf_surface_accuracy, "cf_surface_pairs": ev.cf_surface_pairs,
+           "cf_between": ev.cf_between_accuracy, "cf_between_pairs": ev.cf_between_pairs,
+           "match": ev.expert_match_rate, "regret": ev.mean_regret, "lethal": ev.lethal_rate}  # fmt: skip
+    if calibration is not None:  # the class costs as the arc planner reads them, and the grass premium
+        planner = planner_class_cost(reward, held, cached_world, calibration)
+        out.update(planner_cost=planner, grass_premium=planner["grass"] - planner["paved"])
+    return out
+
+
+def _score_model(model, held, cfg, anns) -> dict:
+    """:func:`_score` of a trained network, with its stored cost calibration."""
+    return _score(predict_reward(model, held.features), held, cfg, anns, getattr(model, "cost_calibration", None))
 
 
 def heldout_windows(cfg, demos_cfg, n: int = 300):
@@ -126,7 +135,7 @@ def main() -> None:
             untrained = MultiScaleFCN(held.features.shape[1], cfg.msfcn).eval()
             results.setdefault("untrained", []).append(_score(predict_reward(untrained, held.features), held, cfg, anns))
             for name, sub in (("phase1", "phase1"), ("phase3", "round0")):
-                results.setdefault(name, []).append(_score(predict_reward(load_checkpoint(work / sub), held.features), held, cfg, anns))
+                results.setdefault(name, []).append(_score_model(load_checkpoint(work / sub), held, cfg, anns))
             print(f"seed {seed}: phase1 {results['phase1'][-1]['cf_surface']:.3f} phase3 {results['phase3'][-1]['cf_surface']:.3f} "
                   "(counterfactual surface accuracy)", flush=True)  # fmt: skip
             args.out.write_text(json.dumps(results, indent=1, default=float))
@@ -145,7 +154,7 @@ def main() -> None:
                                            generator=torch.Generator().manual_seed(seed), out_dir=work / "phase1",
                                            progress=True).model  # fmt: skip
             (work / "annotations").mkdir(parents=True, exist_ok=True)
-            s = _score(predict_reward(model, held.features), held, cfg, anns)
+            s = _score_model(model, held, cfg, anns)
             s.update(windows=len(train), minutes=(time.perf_counter() - t) / 60)
             results.setdefault("phase1", []).append(s)
             print(f"seed {seed}: {len(train)} windows; phase1 {s['within']:.3f} (within-frame ranking)", flush=True)
@@ -156,7 +165,7 @@ def main() -> None:
                                   out_dir=work, annotator=WorldAnnotator(cached_world, cfg.annotator), progress=True)  # fmt: skip
         minutes = (time.perf_counter() - t) / 60
         for name, model in (("phase1", res.phase1.model), ("phase3", res.final.model)):
-            s = _score(predict_reward(model, held.features), held, cfg, anns)
+            s = _score_model(model, held, cfg, anns)
             s.update(windows=len(train), minutes=minutes, selected=len(res.rounds[0].selected) if res.rounds else 0)
             results.setdefault(name, []).append(s)
         print(f"seed {seed}: {len(train)} windows, {minutes:.1f} min; phase1 {results['phase1'][-1]['within']:.3f} "

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from reward_heldout import _score, heldout_windows  # benchmarks/ is the script's folder
+from reward_heldout import _score_model, heldout_windows  # benchmarks/ is the script's folder
 
 from creste_lab.config import get_preset
 from creste_lab.reward.active import (
@@ -205,11 +205,11 @@ def main() -> None:
     res = train_reward_model(train, irl3, cfg.msfcn, generator=torch.Generator().manual_seed(init), cf_visits=visits,
                              cf_paths=paths, cf_weights=weights_k, cf_levels=levels, out_dir=args.save,
                              model=load_checkpoint(seed_dir / "phase1").train() if args.warm else None)  # fmt: skip
-    s = _score(predict_reward(res.model, held.features), held, cfg, anns)
+    s = _score_model(res.model, held, cfg, anns)
     s.update(train_s=time.perf_counter() - t, rho_s=shares)
     args.out.write_text(json.dumps(s, indent=1, default=float))
     print(f"within {s['within']:.3f} pooled {s['pooled']:.3f} cf_surface {s['cf_surface']:.3f} "
-          f"cf_between {s['cf_between']:.3f}; " + ", ".join(f"{p} {v:.2f}" for p, v in s["pairs"].items()))
+          f"cf_between {s['cf_between']:.3f} grass premium {s['grass_premium']:.3f}; " + ", ".join(f"{p} {v:.2f}" for p, v in s["pairs"].items()))
 
 
 if __name__ == "__main__":

@@ -54,6 +54,7 @@ __all__ = [
     "pairwise_auc",
     "cost_ranking",
     "cost_by_range",
+    "planner_class_cost",
     "RANGE_BINS_M",
     "class_group_index",
 ]
@@ -434,6 +435,62 @@ def cost_by_range(reward: Tensor | np.ndarray, demos: DemoSet, world_of: Callabl
                 row[name] = float(cost[:, m][sel].mean())
         out[f"{a:g}-{b:g} m"] = row
     return out
+
+
+def planner_class_cost(
+    reward: Tensor | np.ndarray,
+    demos: DemoSet,
+    world_of: Callable[[str], RasterLayers],
+    calibration: tuple[float, float],
+    *,
+    max_range_m: float | None = None,
+) -> dict[str, float]:
+    """Mean cost per class group of the FOV cells, in the arc planner's units: how far above paving a reward puts grass.
+
+    The cost is the deployed one with a fixed calibration, ``clip((r_hi − r) / (r_hi − r_lo), 0, 1)``
+    (:func:`~creste_lab.planning.navigator.reward_to_cost`; the checkpoint's ``cost_calibration``), so a difference of
+    0.3 is 30 % of the whole range the planner's arcs are priced on. The *grass premium* ``grass − paved`` predicts
+    how often a reward's robot cuts across grass in closed loop better than the paved < grass ranking AUC does: over
+    twelve ground-truth-BEV rewards, Spearman −0.87 against the held-out grass interventions (AUC −0.66); below 0.2
+    they cut grass 11–20 times in 20 missions (``docs/reward.md`` §5).
+
+    Args:
+        reward: (N, H, W) learned reward of every window of ``demos``.
+        demos: the windows.
+        world_of: area name → world (for the terrain classes).
+        calibration: ``(r_lo, r_hi)`` mapped to cost (1, 0), ``r_hi > r_lo``.
+        max_range_m: only FOV cells closer to the robot than this (the arcs' reach); None: the whole FOV.
+
+    Returns:
+        ``{group: mean cost}`` for the groups of :data:`CLASS_GROUPS` present.
+
+    Raises:
+        ValueError: ``reward`` does not match the windows, the calibration is not finite with ``r_hi > r_lo``, or
+            ``max_range_m`` leaves no FOV cell.
+    """
+    from creste_lab.planning.navigator import reward_to_cost
+    from creste_lab.reward.bev_inputs import world_bev_terrain
+
+    r = reward.detach().cpu().numpy() if isinstance(reward, Tensor) else np.asarray(reward)
+    hidden = demos.require_cost("planner_class_cost")
+    if r.shape != tuple(hidden.shape):
+        raise ValueError(f"planner_class_cost: reward {r.shape} must match the demos' cost {tuple(hidden.shape)}")
+    fov = demos.spec.fov_mask()
+    if max_range_m is not None:
+        xy = demos.grid.cell_centres()
+        fov = fov & (np.hypot(xy[..., 0], xy[..., 1]) < max_range_m)
+        if not fov.any():
+            raise ValueError(f"planner_class_cost: no FOV cell is closer than max_range_m={max_range_m}")
+    group_of = class_group_index()
+    sums = np.zeros(len(CLASS_GROUPS))
+    counts = np.zeros(len(CLASS_GROUPS))
+    for k, w in enumerate(demos.windows):
+        cost = reward_to_cost(r[k], fov, calibration=calibration)[fov]
+        g = group_of[world_bev_terrain(world_of(w.area), w.pose_xyyaw, demos.grid)[fov]]
+        ok = g >= 0
+        sums += np.bincount(g[ok], weights=cost[ok], minlength=len(CLASS_GROUPS))
+        counts += np.bincount(g[ok], minlength=len(CLASS_GROUPS))
+    return {name: float(sums[i] / counts[i]) for i, name in enumerate(CLASS_GROUPS) if counts[i] > 0}
 
 
 def evaluate_reward(
