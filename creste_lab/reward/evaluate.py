@@ -314,6 +314,23 @@ class RankingReport:
         return asdict(self)
 
 
+def _reward_and_fov(reward: Tensor | np.ndarray, demos: DemoSet, name: str,
+                    max_range_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """``reward`` as an array checked against the windows, and the FOV mask (within ``max_range_m`` when given);
+    errors name the calling metric ``name``."""
+    r = reward.detach().cpu().numpy() if isinstance(reward, Tensor) else np.asarray(reward)
+    cost = demos.require_cost(name)
+    if r.shape != tuple(cost.shape):
+        raise ValueError(f"{name}: reward {r.shape} must match the demos' cost {tuple(cost.shape)}")
+    fov = demos.spec.fov_mask()
+    if max_range_m is not None:
+        xy = demos.grid.cell_centres()
+        fov = fov & (np.hypot(xy[..., 0], xy[..., 1]) < max_range_m)
+        if not fov.any():
+            raise ValueError(f"{name}: no FOV cell is closer than max_range_m={max_range_m}")
+    return r, fov
+
+
 def cost_ranking(
     reward: Tensor | np.ndarray,
     demos: DemoSet,
@@ -348,16 +365,8 @@ def cost_ranking(
     """
     from creste_lab.reward.bev_inputs import world_bev_terrain
 
-    r = reward.detach().cpu().numpy() if isinstance(reward, Tensor) else np.asarray(reward)
+    r, fov = _reward_and_fov(reward, demos, "cost_ranking", max_range_m)
     cost = demos.require_cost("cost_ranking")
-    if r.shape != tuple(cost.shape):
-        raise ValueError(f"cost_ranking: reward {r.shape} must match the demos' cost {tuple(cost.shape)}")
-    fov = demos.spec.fov_mask()
-    if max_range_m is not None:
-        xy = demos.grid.cell_centres()
-        fov = fov & (np.hypot(xy[..., 0], xy[..., 1]) < max_range_m)
-        if not fov.any():
-            raise ValueError(f"cost_ranking: no FOV cell is closer than max_range_m={max_range_m}")
     conc = pairs = 0.0
     all_true, all_pred, all_group = [], [], []
     group_of = class_group_index()
@@ -412,11 +421,7 @@ def cost_by_range(reward: Tensor | np.ndarray, demos: DemoSet, world_of: Callabl
     """
     from creste_lab.reward.bev_inputs import world_bev_terrain
 
-    r = reward.detach().cpu().numpy() if isinstance(reward, Tensor) else np.asarray(reward)
-    hidden = demos.require_cost("cost_by_range")
-    if r.shape != tuple(hidden.shape):
-        raise ValueError(f"cost_by_range: reward {r.shape} must match the demos' cost {tuple(hidden.shape)}")
-    fov = demos.spec.fov_mask()
+    r, fov = _reward_and_fov(reward, demos, "cost_by_range")
     xy = demos.grid.cell_centres()[fov]
     rng_m = np.hypot(xy[:, 0], xy[:, 1])
     group_of = class_group_index()
@@ -471,16 +476,7 @@ def planner_class_cost(
     from creste_lab.planning.navigator import reward_to_cost
     from creste_lab.reward.bev_inputs import world_bev_terrain
 
-    r = reward.detach().cpu().numpy() if isinstance(reward, Tensor) else np.asarray(reward)
-    hidden = demos.require_cost("planner_class_cost")
-    if r.shape != tuple(hidden.shape):
-        raise ValueError(f"planner_class_cost: reward {r.shape} must match the demos' cost {tuple(hidden.shape)}")
-    fov = demos.spec.fov_mask()
-    if max_range_m is not None:
-        xy = demos.grid.cell_centres()
-        fov = fov & (np.hypot(xy[..., 0], xy[..., 1]) < max_range_m)
-        if not fov.any():
-            raise ValueError(f"planner_class_cost: no FOV cell is closer than max_range_m={max_range_m}")
+    r, fov = _reward_and_fov(reward, demos, "planner_class_cost", max_range_m)
     group_of = class_group_index()
     sums = np.zeros(len(CLASS_GROUPS))
     counts = np.zeros(len(CLASS_GROUPS))
