@@ -61,7 +61,8 @@ def _score(reward: torch.Tensor, held, cfg, anns, calibration: tuple[float, floa
            "match": ev.expert_match_rate, "regret": ev.mean_regret, "lethal": ev.lethal_rate}  # fmt: skip
     if calibration is not None:  # the class costs as the arc planner reads them, and the grass premium
         planner = planner_class_cost(reward, held, cached_world, calibration)
-        out.update(planner_cost=planner, grass_premium=planner["grass"] - planner["paved"])
+        out.update(planner_cost=planner,  # NaN where the held-out cells lack grass or paving
+                   grass_premium=planner.get("grass", float("nan")) - planner.get("paved", float("nan")))
     return out
 
 

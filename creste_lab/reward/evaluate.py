@@ -456,8 +456,8 @@ def planner_class_cost(
     (:func:`~creste_lab.planning.navigator.reward_to_cost`; the checkpoint's ``cost_calibration``), so a difference of
     0.3 is 30 % of the whole range the planner's arcs are priced on. The *grass premium* ``grass − paved`` predicts
     how often a reward's robot cuts across grass in closed loop better than the paved < grass ranking AUC does: over
-    twelve ground-truth-BEV rewards, Spearman −0.87 against the held-out grass interventions (AUC −0.66); below 0.2
-    they cut grass 11–20 times in 20 missions (``docs/reward.md`` §5).
+    sixteen ground-truth-BEV rewards, Spearman −0.87 against the held-out grass interventions (over the first twelve,
+    AUC −0.66); below 0.2 they cut grass 11–20 times in 20 missions (``docs/reward.md`` §5).
 
     Args:
         reward: (N, H, W) learned reward of every window of ``demos``.
