@@ -54,10 +54,12 @@ def _cpu() -> str:
 
 def _score(reward: torch.Tensor, held, cfg, anns, calibration: tuple[float, float] | None = None) -> dict:
     rk = cost_ranking(reward, held, cached_world)
-    ev = evaluate_reward(reward, held, cfg.irl, cached_world, annotations=anns)
+    ev = evaluate_reward(reward, held, cfg.irl, cached_world, annotations=anns,
+                         reason_levels=dict(cfg.active.reason_levels))
     out = {"within": rk.within_frame, "pooled": rk.pooled, "pairs": rk.per_pair, "group_cost": rk.group_mean_cost,
            "cf_acc": ev.cf_ranking_accuracy, "cf_surface": ev.cf_surface_accuracy, "cf_surface_pairs": ev.cf_surface_pairs,
            "cf_between": ev.cf_between_accuracy, "cf_between_pairs": ev.cf_between_pairs,
+           "cf_operator": ev.cf_operator_accuracy, "cf_operator_pairs": ev.cf_operator_pairs,
            "match": ev.expert_match_rate, "regret": ev.mean_regret, "lethal": ev.lethal_rate}  # fmt: skip
     if calibration is not None:  # the class costs as the arc planner reads them, and the grass premium
         planner = planner_class_cost(reward, held, cached_world, calibration)
@@ -172,7 +174,7 @@ def main() -> None:
         print(f"seed {seed}: {len(train)} windows, {minutes:.1f} min; phase1 {results['phase1'][-1]['within']:.3f} "
               f"phase3 {results['phase3'][-1]['within']:.3f} (within-frame ranking)", flush=True)
         args.out.write_text(json.dumps(results, indent=1, default=float))
-    cols = ("within", "pooled", "cf_acc", "cf_surface", "cf_between", "match", "regret")
+    cols = ("within", "pooled", "cf_acc", "cf_surface", "cf_between", "cf_operator", "match", "regret")
     print("\n| reward | " + " | ".join(cols) + " |\n|---|" + "---|" * len(cols))
     for name, runs in results.items():
         cells = []

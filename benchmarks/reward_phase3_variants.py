@@ -209,7 +209,7 @@ def main() -> None:
     s.update(train_s=time.perf_counter() - t, rho_s=shares)
     args.out.write_text(json.dumps(s, indent=1, default=float))
     print(f"within {s['within']:.3f} pooled {s['pooled']:.3f} cf_surface {s['cf_surface']:.3f} "
-          f"cf_between {s['cf_between']:.3f} grass premium {s['grass_premium']:.3f}; " + ", ".join(f"{p} {v:.2f}" for p, v in s["pairs"].items()))
+          f"cf_between {s['cf_between']:.3f} cf_operator {s['cf_operator']:.3f} grass premium {s['grass_premium']:.3f}; " + ", ".join(f"{p} {v:.2f}" for p, v in s["pairs"].items()))
 
 
 if __name__ == "__main__":

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from creste_lab.reward.annotations import BAD, GOOD, AnnotationStore
+from creste_lab.reward.annotations import BAD, GOOD, AnnotationStore, severity_levels
 from creste_lab.reward.annotator import Annotator
 from creste_lab.reward.config import IrlConfig, RewardConfig
 from creste_lab.reward.counterfactuals import generate_counterfactuals
@@ -172,12 +172,11 @@ def _rejected(ann, reason_weights: Mapping[str, float] | None, reason_levels: Ma
     reason weight among its reasons (1 for an unlisted reason, none, or ``reason_weights=None``), the level the
     largest severity (at least 1)."""
     reasons = ann.reasons if len(ann.reasons) == len(ann.labels) else ((),) * len(ann.labels)
-    for t, lab, why in zip(ann.trajectories, ann.labels, reasons):
+    for t, lab, why, level in zip(ann.trajectories, ann.labels, reasons, severity_levels(ann, reason_levels)):
         if lab != BAD:
             continue
         w = 1.0 if reason_weights is None or not why else max(float(reason_weights.get(r, 1.0)) for r in why)
-        level = max([float((reason_levels or {}).get(r, 1)) for r in why] + [1.0])
-        yield t, w, level
+        yield t, w, float(level)
 
 
 def counterfactual_visits(

@@ -34,7 +34,7 @@ import fcntl
 import json
 import os
 import re
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -42,7 +42,7 @@ import numpy as np
 
 from creste_lab.data.atomic import atomic_save_json, is_temp_file
 
-__all__ = ["SCHEMA", "SCHEMA_VERSION", "GOOD", "BAD", "Annotation", "AnnotationStore"]
+__all__ = ["SCHEMA", "SCHEMA_VERSION", "GOOD", "BAD", "Annotation", "AnnotationStore", "severity_levels"]
 
 SCHEMA = "creste_lab.counterfactual_annotation"
 """Schema tag of every annotation file."""
@@ -160,6 +160,22 @@ class Annotation:
         except ValueError as e:
             raise ValueError(f"{source}: {e}") from e
 
+
+def severity_levels(ann: Annotation, reason_levels: Mapping[str, float] | None = None) -> np.ndarray:
+    """(N,) the operator's severity of each trajectory of ``ann``: 0 for a :data:`GOOD` one, and for a :data:`BAD`
+    one the largest level among its reasons (``reason_levels``, e.g. ``{"costly": 1, "road": 2}``; an unlisted
+    reason, no reason, or ``reason_levels=None`` counts 1), at least 1.
+
+    Example:
+        >>> a = Annotation("s", 0, (np.zeros((2, 2)), np.ones((2, 2)), np.ones((2, 2))), np.array([GOOD, BAD, BAD]),
+        ...                reasons=((), ("costly",), ("costly", "road")))
+        >>> severity_levels(a, {"costly": 1, "road": 2}).tolist()
+        [0.0, 1.0, 2.0]
+    """
+    levels = reason_levels or {}
+    reasons = ann.reasons if len(ann.reasons) == len(ann.labels) else ((),) * len(ann.labels)
+    return np.asarray([0.0 if lab != BAD else max([float(levels.get(r, 1)) for r in why] + [1.0])
+                       for lab, why in zip(ann.labels, reasons, strict=True)])  # fmt: skip
 
 class AnnotationStore:
     """A folder of :class:`Annotation` files keyed by (sequence, frame)."""

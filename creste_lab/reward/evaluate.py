@@ -12,6 +12,9 @@
   reward), so longer paths and low-reward cells both cost.
 - **Between-candidate accuracy**: over pairs of two candidates of one window whose hidden cost per metre
   differs by more than 10 %, the fraction the learned mean cost per metre orders alike (the expert apart).
+- **Operator ranking accuracy**: the same over pairs of two candidates the operator judged with different
+  severities (accepted, a costly detour, a road crossing or long grass run), the judgement the closed loop's
+  interventions follow.
 - **True-cost regret**: ``path_cost(planned) − path_cost(expert)`` in the world's hidden
   cost units (cost/m × m); planned paths touching a lethal cell have infinite cost and are counted
   in ``lethal_rate`` instead of the regret mean. The planned path is a staircase of 0.2 m cells, so a
@@ -21,7 +24,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Protocol
 
@@ -33,7 +36,7 @@ from creste_lab.data.classes import Terrain
 from creste_lab.data.groundtruth import RasterLayers
 from creste_lab.geometry import BevGrid
 from creste_lab.polyline import hausdorff_m, path_cost, polyline_length_m
-from creste_lab.reward.annotations import BAD, Annotation
+from creste_lab.reward.annotations import BAD, Annotation, severity_levels
 from creste_lab.reward.config import IrlConfig
 from creste_lab.reward.demos import DemoSet, _densify, ego_to_world, path_cells
 from creste_lab.reward.irl import solve_policy
@@ -95,6 +98,14 @@ class RewardReport:
     """Over those, the fraction where the candidate of lower hidden cost per metre also has the lower mean learned
     cost per metre (ties: 1/2): how the reward orders two departures from the expert (a grass cut against a road
     detour), which demonstrations alone do not teach."""
+    cf_operator_pairs: int = 0
+    """Pairs of two candidates of one window (the expert left out) that the operator judged with different
+    severities (:func:`~creste_lab.reward.annotations.severity_levels`: 0 accepted, then the level of the worst
+    reason, e.g. 1 for a costly detour, 2 for a road crossing or a long grass run beside paving)."""
+    cf_operator_accuracy: float = math.nan
+    """Over those, the fraction where the candidate the operator judged less severely has the lower mean learned
+    cost per metre (ties: 1/2): :attr:`cf_between_accuracy` with the operator's judgement, the one the closed
+    loop's interventions follow, in place of the hidden cost."""
 
     def to_dict(self) -> dict:
         """Plain dict."""
@@ -215,6 +226,24 @@ def _between_pairs(true: Sequence[float], learned: Sequence[float]) -> tuple[int
             lo, hi = (i, j) if true[i] <= true[j] else (j, i)
             if math.isinf(true[lo]) or not true[hi] > 1.1 * true[lo]:
                 continue
+            pairs += 1
+            correct += _ordered(learned[lo], learned[hi])
+    return pairs, correct
+
+
+def _level_pairs(levels: Sequence[float], learned: Sequence[float]) -> tuple[int, float]:
+    """(pairs, correct) of :attr:`RewardReport.cf_operator_accuracy` over one window's candidates.
+
+    Args:
+        levels: the operator's severity of each candidate (0: accepted).
+        learned: mean learned cost per metre of each candidate.
+    """
+    pairs, correct = 0, 0.0
+    for i in range(len(levels)):
+        for j in range(i + 1, len(levels)):
+            if levels[i] == levels[j]:
+                continue
+            lo, hi = (i, j) if levels[i] < levels[j] else (j, i)
             pairs += 1
             correct += _ordered(learned[lo], learned[hi])
     return pairs, correct
@@ -497,6 +526,7 @@ def evaluate_reward(
     *,
     annotations: Sequence[Annotation | None] | None = None,
     match_m: float = 1.0,
+    reason_levels: Mapping[str, float] | None = None,
 ) -> RewardReport:
     """All held-out metrics of a reward (see the module docstring).
 
@@ -507,6 +537,8 @@ def evaluate_reward(
         world_of: area name → world (for the true cost), e.g. ``lambda a: cached_world(a)``.
         annotations: per window, labelled candidates (ground truth of the simulated annotator) or None.
         match_m: expert-match threshold, metres.
+        reason_levels: severity of each rejection reason for :attr:`RewardReport.cf_operator_accuracy`
+            (:attr:`~creste_lab.reward.config.ActiveConfig.reason_levels`; None: every rejection is level 1).
 
     Returns:
         A :class:`RewardReport`.
@@ -523,8 +555,8 @@ def evaluate_reward(
             continue
         regrets.append(c_plan - c_exp)
         rel.append((c_plan - c_exp) / max(c_exp, 1e-9))
-    pairs = correct = surf_pairs = between_pairs = 0
-    surf_correct = between_correct = 0.0
+    pairs = correct = surf_pairs = between_pairs = operator_pairs = 0
+    surf_correct = between_correct = operator_correct = 0.0
     if annotations is not None:
         fov = demos.spec.fov_mask()
         for k, ann in enumerate(annotations):
@@ -540,6 +572,9 @@ def evaluate_reward(
             n_pairs, n_correct = _between_pairs(true[1:], learned[1:])
             between_pairs += n_pairs
             between_correct += n_correct
+            n_pairs, n_correct = _level_pairs(severity_levels(ann, reason_levels)[1:].tolist(), learned[1:])
+            operator_pairs += n_pairs
+            operator_correct += n_correct
             for i in np.flatnonzero(np.asarray(ann.labels) == BAD).tolist():
                 pairs += 1
                 correct += int(integral[0][0] < integral[i][0])  # the expert scores strictly above the candidate
@@ -557,4 +592,6 @@ def evaluate_reward(
         cf_surface_pairs=surf_pairs, cf_surface_accuracy=surf_correct / surf_pairs if surf_pairs else math.nan,
         cf_between_pairs=between_pairs,
         cf_between_accuracy=between_correct / between_pairs if between_pairs else math.nan,
+        cf_operator_pairs=operator_pairs,
+        cf_operator_accuracy=operator_correct / operator_pairs if operator_pairs else math.nan,
     )  # fmt: skip

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -165,6 +166,32 @@ class TestEvaluate:
         assert rep.cf_between_pairs == 3 * len(anns) and rep.cf_between_accuracy == 1.0
         assert flat.cf_between_accuracy == 0.5 and inverted.cf_between_accuracy == 0.0
 
+    def test_operator_accuracy_follows_the_operator_severities(self, street_demos, street_crop) -> None:
+        cfg = IrlConfig(vi_iters=40, horizon=25)
+        anns = []
+        for w in street_demos.windows:
+            e = w.path_ego
+            zigzag = e + np.stack([np.zeros(len(e)), 0.4 * np.sin(np.linspace(0, 6 * np.pi, len(e)))], -1)
+            grass, road = e + [0.0, -1.6], e + [0.0, 1.5]
+            # the operator calls the long grass run as bad as the road, the zigzag on the sidewalk only costly
+            anns.append(Annotation(w.sequence, w.frame, (e, grass, road, zigzag), np.array([GOOD, BAD, BAD, BAD]),
+                                   reasons=((), ("costly", "offpath"), ("road",), ("costly",))))  # fmt: skip
+        levels = {"costly": 1, "offpath": 2, "road": 2}
+
+        def report(reward, **kw):
+            return evaluate_reward(reward, street_demos, cfg, lambda a: street_crop, annotations=anns, **kw)
+
+        oracle = oracle_reward(street_demos)
+        rep = report(oracle, reason_levels=levels)
+        # per window: zigzag (1) < grass (2) and zigzag (1) < road (2); grass and road are level, so not a pair
+        assert rep.cf_operator_pairs == 2 * len(anns) and rep.cf_operator_accuracy == 1.0
+        assert report(-oracle, reason_levels=levels).cf_operator_accuracy == 0.0
+        assert report(torch.zeros_like(oracle), reason_levels=levels).cf_operator_accuracy == 0.5
+        # the operator's severities, not the hidden cost: road above grass at level 3 adds the grass-road pair
+        assert report(oracle, reason_levels={**levels, "road": 3}).cf_operator_pairs == 3 * len(anns)
+        # without levels every rejection is level 1: no pair among three rejected candidates
+        plain = report(oracle)
+        assert plain.cf_operator_pairs == 0 and math.isnan(plain.cf_operator_accuracy)
 
 class TestActive:
     def test_select(self) -> None:
