@@ -116,6 +116,8 @@ def main() -> None:
     ap.add_argument("--rank-push", choices=("both", "worse", "exclusive"), default=None,
                     help="IrlConfig.cf_rank_between_push (default: the preset's)")
     ap.add_argument("--rank-margin", type=float, default=None, help="IrlConfig.cf_rank_margin (default: the preset's)")
+    ap.add_argument("--rank-per-cell", type=int, choices=(0, 1), default=None,
+                    help="IrlConfig.cf_rank_per_cell (default: the preset's)")
     ap.add_argument("--rank-shift", type=int, choices=(0, 1), default=None, help="IrlConfig.cf_rank_shift (default: the preset's)")
     ap.add_argument("--policy-candidates", action="store_true",
                     help="add the seed's Phase I planned path to each labelled window (ActiveConfig.policy_candidates); "
@@ -187,7 +189,8 @@ def main() -> None:
     ranking = {"cf_rank_weight": args.rank_weight, "cf_rank_temperature": args.rank_temperature,
                "cf_rank_between_push": args.rank_push, "cf_rank_between_weight": args.rank_between,
                "cf_rank_margin": args.rank_margin,
-               "cf_rank_shift": None if args.rank_shift is None else bool(args.rank_shift)}  # fmt: skip
+               "cf_rank_shift": None if args.rank_shift is None else bool(args.rank_shift),
+               "cf_rank_per_cell": None if args.rank_per_cell is None else bool(args.rank_per_cell)}  # fmt: skip
     irl3 = dataclasses.replace(irl3, **{k: v for k, v in ranking.items() if v is not None})
     reason_levels = dict(cfg.active.reason_levels) if args.reason_levels is None else \
         _reason_map(ap, "--reason-levels", args.reason_levels, int)

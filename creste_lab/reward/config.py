@@ -191,6 +191,10 @@ class IrlConfig:
     cf_rank_shift: bool = False
     """Rank returns of the reward shifted to max 0 over the FOV (what VI and the planner see: a longer candidate
     costs more) instead of the raw reward."""
+    cf_rank_per_cell: bool = False
+    """Rank each trajectory by its mean reward per cell (the expert over its own cells, a candidate over its own)
+    instead of returns per expert cell: length-neutral, as the held-out ranking metrics score, so a pair is
+    decided by what a candidate crosses, not by how long it is."""
     grad_penalty_weight: float = 1.0
     """α_reg of the two-sided gradient penalty (paper 1.0; reference configs 0.01 or 1e−4)."""
     smooth_weight: float = 4.0
@@ -227,6 +231,8 @@ class IrlConfig:
         if self.cf_rank_between_push not in ("both", "worse", "exclusive"):
             raise ValueError("IrlConfig.cf_rank_between_push must be 'both', 'worse' or 'exclusive', "
                              f"got {self.cf_rank_between_push!r}")  # fmt: skip
+        if self.cf_rank_per_cell and self.cf_rank_between_push == "exclusive":
+            raise ValueError("IrlConfig.cf_rank_per_cell cannot be combined with cf_rank_between_push='exclusive'")
         if not self.cf_rank_temperature > 0:
             raise ValueError(f"IrlConfig.cf_rank_temperature must be > 0, got {self.cf_rank_temperature}")
         for name in ("maxent_weight", "cf_rank_weight", "cf_rank_between_weight", "cf_rank_margin", "grad_penalty_weight", "smooth_weight", "lr", "weight_decay"):

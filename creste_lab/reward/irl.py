@@ -178,6 +178,7 @@ def counterfactual_ranking_loss(
     between_push: str = "both",
     margin: float = 0.0,
     shift: bool = False,
+    per_cell: bool = False,
 ) -> Tensor:
     """Per-trajectory ranking of the expert over its rejected counterfactuals (Bradley–Terry).
 
@@ -219,6 +220,9 @@ def counterfactual_ranking_loss(
             candidate longer than the expert loses by its length and a shortcut has to be paid for by its
             cells. Without it the returns use ``r`` as it is: where the reward is positive a detour gains by its
             length and a shortcut loses by its shortness whatever it crosses.
+        per_cell: compare mean rewards per cell, ``R_k = ⟨S_k, r⟩ / |S_k|`` (the expert's over its own cells),
+            instead of returns per expert cell: a candidate's length no longer counts, only the cells it crosses
+            (the held-out metrics score mean cost per metre). Cells shared with the expert then no longer cancel.
 
     Returns:
         Scalar loss.
@@ -237,6 +241,9 @@ def counterfactual_ranking_loss(
         raise ValueError(f"counterfactual_ranking_loss: temperature must be > 0, got {temperature}")
     if not margin >= 0:
         raise ValueError(f"counterfactual_ranking_loss: margin must be >= 0, got {margin}")
+    if per_cell and between_push == "exclusive":
+        raise ValueError("counterfactual_ranking_loss: per_cell compares means over each trajectory's own cells, "
+                         "which the shared cells of between_push='exclusive' do not split; use 'both' or 'worse'")
     if reward.ndim != 3 or expert_visits.shape != reward.shape:
         raise ValueError(f"counterfactual_ranking_loss: reward {tuple(reward.shape)} and expert_visits "
                          f"{tuple(expert_visits.shape)} must be the same (B, H, W)")  # fmt: skip
@@ -256,7 +263,8 @@ def counterfactual_ranking_loss(
     n_e = e.sum(dim=(1, 2)).clamp(min=1.0)
     r_e = (e * reward).sum(dim=(1, 2)) / n_e
     s = cf_paths.detach().to(reward.dtype) * m
-    r_k = torch.einsum("bkhw,bhw->bk", s, reward) / n_e[:, None]
+    n_k = s.sum(dim=(2, 3)).clamp(min=1.0) if per_cell else n_e[:, None]
+    r_k = torch.einsum("bkhw,bhw->bk", s, reward) / n_k
     w = cf_weights.detach().to(reward.dtype)
     if cf_levels is not None and tuple(cf_levels.shape) != tuple(w.shape):
         raise ValueError(f"counterfactual_ranking_loss: cf_levels {tuple(cf_levels.shape)} must be {tuple(w.shape)}")
@@ -468,7 +476,8 @@ def irl_step(
                                            temperature=cfg.cf_rank_temperature, cf_levels=cf_levels,
                                            between_weight=cfg.cf_rank_between_weight,
                                            between_push=cfg.cf_rank_between_push,
-                                           margin=cfg.cf_rank_margin, shift=cfg.cf_rank_shift)  # fmt: skip
+                                           margin=cfg.cf_rank_margin, shift=cfg.cf_rank_shift,
+                                           per_cell=cfg.cf_rank_per_cell)  # fmt: skip
         loss = loss + cfg.cf_rank_weight * rank
         rank = rank.detach()
     return IrlStep(loss, vis.detach(), gp.detach(), sm.detach(), reward.detach(), policy, visits, expert_visits, cf_visits,

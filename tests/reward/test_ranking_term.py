@@ -178,6 +178,23 @@ class TestRankingLoss:
         assert float(g_both[2]) == pytest.approx(expert[2] - pair_grad)  # ... but the grass cut is raised
         assert float(g_worse[1]) == pytest.approx(expert[1] + pair_grad)  # "worse" lowers the shared paving
 
+    def test_per_cell_compares_means_over_each_trajectorys_own_cells(self) -> None:
+        e = torch.tensor([[[1.0, 1.0, 0.0, 0.0, 0.0]]])
+        s = torch.tensor([[[[0.0, 1.0, 1.0, 1.0, 1.0]]]])  # a longer candidate: 4 cells against the expert's 2
+        w = torch.ones(1, 1)
+        r = torch.tensor([[[0.2, 0.5, 0.1, 0.1, 0.1]]], requires_grad=True)
+        # R_E = (0.2 + 0.5) / 2 = 0.35; per cell R_S = (0.5 + 0.3) / 4 = 0.2; per expert cell it would be 0.8 / 2 = 0.4
+        loss = counterfactual_ranking_loss(r, e, s, w, temperature=0.5, per_cell=True)
+        assert float(loss) == pytest.approx(math.log1p(math.exp((0.2 - 0.35) / 0.5)), rel=1e-6)
+        plain = counterfactual_ranking_loss(r, e, s, w, temperature=0.5)
+        assert float(plain) == pytest.approx(math.log1p(math.exp((0.4 - 0.35) / 0.5)), rel=1e-6)
+        loss.backward()
+        g = r.grad[0, 0]
+        # the candidate's own cells get 1/4 of the push each, the expert's 1/2; the shared cell both (1/4 − 1/2 < 0)
+        assert g[2] == pytest.approx(g[3]) and g[3] == pytest.approx(g[4]) and float(g[2]) > 0
+        assert float(g[0]) == pytest.approx(-2 * float(g[2]), rel=1e-6)
+        assert float(g[1]) == pytest.approx(float(g[0]) + float(g[2]), rel=1e-6)
+
     def test_exceptions(self) -> None:
         e, s, w = _line()
         r = torch.zeros(1, 1, 4)
@@ -191,6 +208,10 @@ class TestRankingLoss:
             IrlConfig(cf_rank_temperature=-1.0)
         with pytest.raises(ValueError, match="cf_rank_weight"):
             IrlConfig(cf_rank_weight=-1.0)
+        with pytest.raises(ValueError, match="per_cell"):
+            counterfactual_ranking_loss(r, e, s, w, cf_levels=torch.ones(1, 1), per_cell=True, between_push="exclusive")
+        with pytest.raises(ValueError, match="cf_rank_per_cell"):
+            IrlConfig(cf_rank_per_cell=True, cf_rank_between_push="exclusive")
 
 
 class TestRankingData:
