@@ -10,8 +10,10 @@ both rewards on the held-out areas, beside the untrained network, the zero rewar
 
 - cost ranking agreement within a frame and pooled (:func:`creste_lab.reward.evaluate.cost_ranking`),
   and per class pair;
-- counterfactual ranking accuracy on freshly generated, simulator-labelled held-out candidates, expert
-  match rate and regret of the planned paths (:func:`creste_lab.reward.evaluate.evaluate_reward`).
+- counterfactual ranking accuracy on freshly generated, simulator-labelled held-out candidates (against the
+  expert, ``cf_acc`` / ``cf_surface``; among themselves by hidden cost, ``cf_between``, and by the operator's
+  severities, ``cf_operator``), expert match rate and regret of the planned paths
+  (:func:`creste_lab.reward.evaluate.evaluate_reward`).
 
 It prints the CPU, a markdown table (mean and the range over seeds) and writes ``--out`` (JSON with every
 seed's numbers). Training state is kept under ``--work`` so an interrupted run resumes.
@@ -35,7 +37,13 @@ from creste_lab.reward.active import phase1_irl, run_active_learning
 from creste_lab.reward.annotations import AnnotationStore
 from creste_lab.reward.annotator import WorldAnnotator
 from creste_lab.reward.config import get_reward_preset, reward_grid
-from creste_lab.reward.evaluate import cost_ranking, evaluate_reward, oracle_reward, planner_class_cost
+from creste_lab.reward.evaluate import (
+    OPERATOR_LEVELS,
+    cost_ranking,
+    evaluate_reward,
+    oracle_reward,
+    planner_class_cost,
+)
 from creste_lab.reward.msfcn import MultiScaleFCN
 from creste_lab.reward.train import load_checkpoint, predict_reward, train_reward_model
 from creste_lab.sim.areas import area_names
@@ -54,8 +62,7 @@ def _cpu() -> str:
 
 def _score(reward: torch.Tensor, held, cfg, anns, calibration: tuple[float, float] | None = None) -> dict:
     rk = cost_ranking(reward, held, cached_world)
-    ev = evaluate_reward(reward, held, cfg.irl, cached_world, annotations=anns,
-                         reason_levels=dict(cfg.active.reason_levels))
+    ev = evaluate_reward(reward, held, cfg.irl, cached_world, annotations=anns, reason_levels=OPERATOR_LEVELS)
     out = {"within": rk.within_frame, "pooled": rk.pooled, "pairs": rk.per_pair, "group_cost": rk.group_mean_cost,
            "cf_acc": ev.cf_ranking_accuracy, "cf_surface": ev.cf_surface_accuracy, "cf_surface_pairs": ev.cf_surface_pairs,
            "cf_between": ev.cf_between_accuracy, "cf_between_pairs": ev.cf_between_pairs,

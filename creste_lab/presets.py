@@ -137,10 +137,13 @@ def _lab() -> PresetConfig:
     paper's α·ρ_S (α = 0): on 3 seeds, held-out within-frame ranking 0.931 against 0.843 with α = 0.5. The simulated
     operator also applies the closed-loop operator's grass rule (``offpath_run_m = 5``: a candidate that stays more than
     5 m on grass or dirt beside paving is rejected as ``"offpath"``, as severe as a road crossing), without which Phase
-    III was only level with Phase I in closed loop (59 against 57 held-out interventions over 3 seeds); with it Phase III
-    needs fewer than Phase I in two reruns of 3 seeds on two machines (44 against 57; 158 against 193 over 3 agent
-    seeds: 0.83 [0.68, 1.01]×; ``docs/reward.md`` §3.1 and §5). The ``paper`` preset keeps α = 0.5, no ranking term and
-    the cost-only operator.
+    III was only level with Phase I in closed loop (59 against 57 held-out interventions over 3 seeds). Among the
+    rejections, a lethal contact ranks one level above a road crossing or a long grass run (``reason_levels``: costly
+    1, offpath and road 2, lethal 3): on 3 seeds that orders held-out candidates 11.9 points better than Phase I
+    (``cf_between`` 0.869 against 0.750; 9.5 points with lethal at 2) and needs as many held-out interventions as
+    lethal at 2 (43 and 43 against Phase I's 39, intervals including 1) and fewer in distribution (17 against Phase
+    I's 25; ``docs/reward.md`` §3.1 and §5). The ``paper`` preset keeps α = 0.5, no ranking term and the cost-only
+    operator.
     """
     labels = LabelConfig(depth=DepthConfig(accumulate_scans=10), pca_components=64, static_horizon=8, elevation_horizon=4)
     rgbd = _encoder_for(labels, feature_channels=64, decoder_channels=96, depth_hidden=64, semantic_hidden=64)
@@ -168,7 +171,8 @@ def _lab() -> PresetConfig:
             counterfactuals=CounterfactualConfig(offset_mean_m=2.0, offset_std_m=1.0),
             annotator=AnnotatorConfig(offpath_run_m=5.0),
             active=ActiveConfig(phase1_epochs=4, phase3_epochs=4, select_hausdorff_m=0.0, max_selected=400,
-                                reason_weights=(("costly", 0.25),), phase3_alpha=0.0),  # fmt: skip
+                                reason_weights=(("costly", 0.25),), phase3_alpha=0.0,
+                                reason_levels=(("costly", 1), ("offpath", 2), ("road", 2), ("lethal", 3))),  # fmt: skip
         ),
     )
 

@@ -47,6 +47,7 @@ __all__ = [
     "RankingReport",
     "CostRasters",
     "CLASS_GROUPS",
+    "OPERATOR_LEVELS",
     "planned_paths",
     "path_score",
     "path_mean_cost",
@@ -264,6 +265,12 @@ def oracle_reward(demos: DemoSet, *, lethal_reward: float = -20.0) -> Tensor:
     c = demos.require_cost("oracle_reward").clone()
     return torch.where(torch.isfinite(c), -c, torch.full_like(c, lethal_reward))
 
+
+OPERATOR_LEVELS: dict[str, int] = {"costly": 1, "offpath": 2, "road": 2, "lethal": 2}
+"""Severity of each rejection reason as the closed-loop operator acts on it, for
+:attr:`RewardReport.cf_operator_accuracy`: a costly detour is tolerated, while a road crossing, a lethal contact
+and a long grass run beside paving each make it take over. Fixed, so the score does not move with the levels a
+recipe trains on (:attr:`~creste_lab.reward.config.ActiveConfig.reason_levels`)."""
 
 CLASS_GROUPS: dict[str, tuple[Terrain, ...]] = {
     "paved": (Terrain.SIDEWALK, Terrain.FOOTWAY, Terrain.CROSSWALK, Terrain.RAMP),
@@ -537,8 +544,8 @@ def evaluate_reward(
         world_of: area name → world (for the true cost), e.g. ``lambda a: cached_world(a)``.
         annotations: per window, labelled candidates (ground truth of the simulated annotator) or None.
         match_m: expert-match threshold, metres.
-        reason_levels: severity of each rejection reason for :attr:`RewardReport.cf_operator_accuracy`
-            (:attr:`~creste_lab.reward.config.ActiveConfig.reason_levels`; None: every rejection is level 1).
+        reason_levels: severity of each rejection reason for :attr:`RewardReport.cf_operator_accuracy`, e.g.
+            :data:`OPERATOR_LEVELS` (None: every rejection is level 1).
 
     Returns:
         A :class:`RewardReport`.

@@ -244,7 +244,8 @@ class TestRankingData:
         want, _ = counterfactual_visits(street_demos, store, reason_weights={"costly": 0.25})
         assert torch.equal(off.visits, want) and off.paths is None and off.has_cf.tolist()[2]
         on = counterfactual_inputs(street_demos, store, cfg, irl=dataclasses.replace(cfg.irl, cf_rank_weight=1.0))
-        assert on.paths.shape[1] == 2 and on.weights[2].tolist() == [0.25, 1.0] and on.levels[2].tolist() == [1.0, 2.0]
+        # the lab preset's levels: costly 1, road 2, lethal 3 (a trajectory takes its worst reason's)
+        assert on.paths.shape[1] == 2 and on.weights[2].tolist() == [0.25, 1.0] and on.levels[2].tolist() == [1.0, 3.0]
         assert set(on.train_kwargs()) == {"cf_visits", "cf_paths", "cf_weights", "cf_levels"}
 
     def test_ranking_term_trains_the_candidate_down(self, street_demos, tmp_path) -> None:

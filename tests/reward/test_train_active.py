@@ -21,7 +21,7 @@ from creste_lab.reward.active import (
 from creste_lab.reward.annotations import BAD, GOOD, Annotation, AnnotationStore
 from creste_lab.reward.annotator import WorldAnnotator
 from creste_lab.reward.config import IrlConfig, MsfcnConfig, RewardConfig, get_reward_preset
-from creste_lab.reward.evaluate import evaluate_reward, oracle_reward, path_score
+from creste_lab.reward.evaluate import OPERATOR_LEVELS, evaluate_reward, oracle_reward, path_score
 from creste_lab.reward.msfcn import MultiScaleFCN
 from creste_lab.reward.train import load_checkpoint, predict_reward, train_reward_model
 
@@ -185,6 +185,7 @@ class TestEvaluate:
         rep = report(oracle, reason_levels=levels)
         # per window: zigzag (1) < grass (2) and zigzag (1) < road (2); grass and road are level, so not a pair
         assert rep.cf_operator_pairs == 2 * len(anns) and rep.cf_operator_accuracy == 1.0
+        assert report(oracle, reason_levels=OPERATOR_LEVELS).cf_operator_pairs == 2 * len(anns)  # the same levels
         assert report(-oracle, reason_levels=levels).cf_operator_accuracy == 0.0
         assert report(torch.zeros_like(oracle), reason_levels=levels).cf_operator_accuracy == 0.5
         # the operator's severities, not the hidden cost: road above grass at level 3 adds the grass-road pair
