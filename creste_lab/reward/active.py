@@ -171,8 +171,8 @@ def _rejected(ann, reason_weights: Mapping[str, float] | None, reason_levels: Ma
     """``(trajectory, weight, level)`` of each rejected trajectory of an annotation: the weight is the largest
     reason weight among its reasons (1 for an unlisted reason, none, or ``reason_weights=None``), the level the
     largest severity (at least 1)."""
-    reasons = ann.reasons if len(ann.reasons) == len(ann.labels) else ((),) * len(ann.labels)
-    for t, lab, why, level in zip(ann.trajectories, ann.labels, reasons, severity_levels(ann, reason_levels)):
+    levels = severity_levels(ann, reason_levels)
+    for t, lab, why, level in zip(ann.trajectories, ann.labels, ann.trajectory_reasons, levels, strict=True):
         if lab != BAD:
             continue
         w = 1.0 if reason_weights is None or not why else max(float(reason_weights.get(r, 1.0)) for r in why)

@@ -124,6 +124,11 @@ class Annotation:
         """The trajectories labelled :data:`BAD` (the counterfactuals training uses)."""
         return tuple(t for t, lab in zip(self.trajectories, self.labels) if lab == BAD)
 
+    @property
+    def trajectory_reasons(self) -> tuple[tuple[str, ...], ...]:
+        """One tuple of reasons per trajectory (all empty when the annotation gives none)."""
+        return self.reasons if self.reasons else ((),) * len(self.labels)
+
     def to_json(self) -> dict:
         """The versioned JSON document (see the module docstring)."""
         return {
@@ -173,9 +178,9 @@ def severity_levels(ann: Annotation, reason_levels: Mapping[str, float] | None =
         [0.0, 1.0, 2.0]
     """
     levels = reason_levels or {}
-    reasons = ann.reasons if len(ann.reasons) == len(ann.labels) else ((),) * len(ann.labels)
     return np.asarray([0.0 if lab != BAD else max([float(levels.get(r, 1)) for r in why] + [1.0])
-                       for lab, why in zip(ann.labels, reasons, strict=True)])  # fmt: skip
+                       for lab, why in zip(ann.labels, ann.trajectory_reasons, strict=True)])  # fmt: skip
+
 
 class AnnotationStore:
     """A folder of :class:`Annotation` files keyed by (sequence, frame)."""

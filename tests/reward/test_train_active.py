@@ -131,6 +131,14 @@ class TestTraining:
             train_reward_model(street_demos, FAST, TINY, generator=torch.Generator(), cf_visits=torch.zeros(2, 3, 3))
 
 
+def _street_candidates(w) -> tuple[np.ndarray, ...]:
+    """The expert of a street window and three candidates: grass (y = 3.4, 2.5/m), road (y = 6.5, 50/m) and a
+    zigzag that stays on the sidewalk (worse by length only)."""
+    e = w.path_ego
+    zigzag = e + np.stack([np.zeros(len(e)), 0.4 * np.sin(np.linspace(0, 6 * np.pi, len(e)))], -1)
+    return e, e + [0.0, -1.6], e + [0.0, 1.5], zigzag
+
+
 class TestEvaluate:
     def test_oracle_beats_a_flat_reward(self, street_demos, street_crop) -> None:
         cfg = IrlConfig(vi_iters=80, horizon=40)
@@ -150,10 +158,7 @@ class TestEvaluate:
         cfg = IrlConfig(vi_iters=40, horizon=25)
         anns = []
         for w in street_demos.windows:
-            e = w.path_ego
-            zigzag = e + np.stack([np.zeros(len(e)), 0.4 * np.sin(np.linspace(0, 6 * np.pi, len(e)))], -1)
-            grass, road = e + [0.0, -1.6], e + [0.0, 1.5]  # y = 3.4 (grass, 2.5/m) and 6.5 (road, 50/m)
-            anns.append(Annotation(w.sequence, w.frame, (e, grass, road, zigzag), np.array([GOOD, BAD, BAD, BAD])))
+            anns.append(Annotation(w.sequence, w.frame, _street_candidates(w), np.array([GOOD, BAD, BAD, BAD])))
         oracle = oracle_reward(street_demos)
         rep = evaluate_reward(oracle, street_demos, cfg, lambda a: street_crop, annotations=anns)
         # the zigzag stays on the sidewalk: bad by length only, so it is left out of the surface pairs
@@ -170,11 +175,8 @@ class TestEvaluate:
         cfg = IrlConfig(vi_iters=40, horizon=25)
         anns = []
         for w in street_demos.windows:
-            e = w.path_ego
-            zigzag = e + np.stack([np.zeros(len(e)), 0.4 * np.sin(np.linspace(0, 6 * np.pi, len(e)))], -1)
-            grass, road = e + [0.0, -1.6], e + [0.0, 1.5]
             # the operator calls the long grass run as bad as the road, the zigzag on the sidewalk only costly
-            anns.append(Annotation(w.sequence, w.frame, (e, grass, road, zigzag), np.array([GOOD, BAD, BAD, BAD]),
+            anns.append(Annotation(w.sequence, w.frame, _street_candidates(w), np.array([GOOD, BAD, BAD, BAD]),
                                    reasons=((), ("costly", "offpath"), ("road",), ("costly",))))  # fmt: skip
         levels = {"costly": 1, "offpath": 2, "road": 2}
 
@@ -193,6 +195,7 @@ class TestEvaluate:
         # without levels every rejection is level 1: no pair among three rejected candidates
         plain = report(oracle)
         assert plain.cf_operator_pairs == 0 and math.isnan(plain.cf_operator_accuracy)
+
 
 class TestActive:
     def test_select(self) -> None:
