@@ -94,6 +94,29 @@ def _reason_map(ap: argparse.ArgumentParser, flag: str, spec: str, cast) -> dict
         ap.error(f"{flag}: expected reason=value,..., got {spec!r}")
 
 
+def _order_costly(train, store, weights, reason_levels, levels, bin_width: float) -> None:
+    """Raise each level-1 rejection by ``q / 20`` (q = its cost-ratio bin, < 20) in place, so the ranking term's
+    between pairs order two costly detours of a window by the operator's own cost."""
+    from creste_lab.reward.active import _rejected
+    operator = WorldAnnotator(cached_world, get_reward_preset("lab", quick=False).annotator)
+    anns = store.load_many([train.key(k) for k in range(len(train))])
+    bins = []
+    for k in range(len(train)):
+        ann = anns.get(train.key(k))
+        if ann is None:
+            continue
+        rows = [row for row in _rejected(ann, weights, reason_levels) if row[1] > 0]
+        for j, (t, _, level) in enumerate(rows):
+            if level != 1:
+                continue
+            d = operator.judge(train.windows[k], t, ann.trajectories[0])
+            q = min(19, int((d.cost / d.expert_cost - 1.0) / bin_width)) if np.isfinite(d.cost) else 19
+            levels[k, j] = 1 + max(q, 0) / 20
+            bins.append(q)
+    print(f"costly rejections ordered by cost ratio: {len(bins)}, bins {np.bincount(np.clip(bins, 0, 19)).tolist()}",
+          flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, required=True, help="the reward_heldout.py seed whose windows and labels to use")
@@ -115,6 +138,8 @@ def main() -> None:
                     help="IrlConfig.cf_rank_between_weight: pairs of rejected candidates ordered by severity (default: the preset's)")
     ap.add_argument("--rank-push", choices=("both", "worse", "exclusive"), default=None,
                     help="IrlConfig.cf_rank_between_push (default: the preset's)")
+    ap.add_argument("--rank-raise", type=float, default=None,
+                    help="IrlConfig.cf_rank_between_raise, with --rank-push exclusive (default: the preset's)")
     ap.add_argument("--rank-margin", type=float, default=None, help="IrlConfig.cf_rank_margin (default: the preset's)")
     ap.add_argument("--rank-per-cell", type=int, choices=(0, 1), default=None,
                     help="IrlConfig.cf_rank_per_cell (default: the preset's)")
@@ -132,6 +157,9 @@ def main() -> None:
     ap.add_argument("--reason-levels", default=None,
                     help="ActiveConfig.reason_levels as reason=level,... (e.g. costly=1,offpath=2,road=3,lethal=3; "
                          "default: the preset's)")
+    ap.add_argument("--cost-order", type=float, default=None,
+                    help="order the 'costly'-only rejections of a window among themselves by the operator's cost ratio "
+                         "to the expert, in bins of this width (e.g. 0.1; default: off)")
     ap.add_argument("--warm", action="store_true", help="start Phase III from the seed's Phase I network (default: from scratch)")
     ap.add_argument("--epochs", type=int, default=4, help="Phase III epochs")
     ap.add_argument("--save", type=Path, default=None, help="write the Phase III checkpoint here")
@@ -188,7 +216,7 @@ def main() -> None:
                                epochs=args.epochs)  # fmt: skip
     ranking = {"cf_rank_weight": args.rank_weight, "cf_rank_temperature": args.rank_temperature,
                "cf_rank_between_push": args.rank_push, "cf_rank_between_weight": args.rank_between,
-               "cf_rank_margin": args.rank_margin,
+               "cf_rank_margin": args.rank_margin, "cf_rank_between_raise": args.rank_raise,
                "cf_rank_shift": None if args.rank_shift is None else bool(args.rank_shift),
                "cf_rank_per_cell": None if args.rank_per_cell is None else bool(args.rank_per_cell)}  # fmt: skip
     irl3 = dataclasses.replace(irl3, **{k: v for k, v in ranking.items() if v is not None})
@@ -198,6 +226,8 @@ def main() -> None:
     if irl3.cf_rank_weight > 0:
         paths, weights_k, levels = counterfactual_paths(train, store, reason_weights=weights,
                                                         reason_levels=reason_levels)  # fmt: skip
+        if args.cost_order is not None:
+            _order_costly(train, store, weights, reason_levels, levels, args.cost_order)
     if args.repeat > 1:
         idx = torch.cat([torch.arange(len(train))] + [torch.nonzero(has).flatten()] * (args.repeat - 1))
         train, visits = train.subset(idx.tolist()), visits[idx]

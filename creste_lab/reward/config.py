@@ -185,6 +185,9 @@ class IrlConfig:
     worse one crosses alone (see :func:`~creste_lab.reward.irl.counterfactual_ranking_loss`). Measured on
     held-out windows (seed 1, ``docs/experiments/2026-12-17-ranking-term.md``): "worse" lowers the paving every
     candidate starts on and ranks cells 0.438 against 0.933 for "both"; kept for the comparison."""
+    cf_rank_between_raise: float = 0.0
+    """β ∈ [0, 1] of ``cf_rank_between_push="exclusive"``: the weight with which a between pair raises the cells
+    only the better candidate crosses (0: not at all; 1: as "both" does)."""
     cf_rank_margin: float = 0.0
     """μ of the ranking term's expert pairs, reward per expert cell: a rejected candidate of severity ℓ must lose
     to the expert by μ·ℓ before its pair stops pushing (0 = plain Bradley–Terry)."""
@@ -230,6 +233,11 @@ class IrlConfig:
             raise ValueError("IrlConfig: vi_iters, horizon and batch_size must be >= 1 and epochs >= 0")
         if self.cf_rank_between_push not in ("both", "worse", "exclusive"):
             raise ValueError("IrlConfig.cf_rank_between_push must be 'both', 'worse' or 'exclusive', "
+                             f"got {self.cf_rank_between_push!r}")  # fmt: skip
+        if not 0.0 <= self.cf_rank_between_raise <= 1.0:
+            raise ValueError(f"IrlConfig.cf_rank_between_raise must be in [0, 1], got {self.cf_rank_between_raise}")
+        if self.cf_rank_between_raise > 0 and self.cf_rank_between_push != "exclusive":
+            raise ValueError("IrlConfig.cf_rank_between_raise applies to cf_rank_between_push='exclusive' only, "
                              f"got {self.cf_rank_between_push!r}")  # fmt: skip
         if self.cf_rank_per_cell and self.cf_rank_between_push == "exclusive":
             raise ValueError("IrlConfig.cf_rank_per_cell cannot be combined with cf_rank_between_push='exclusive'")

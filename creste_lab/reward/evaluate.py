@@ -57,6 +57,9 @@ __all__ = [
     "oracle_reward",
     "pairwise_auc",
     "cost_ranking",
+    "ranking_by_cell_kind",
+    "PairKindScore",
+    "CELL_KINDS",
     "cost_by_range",
     "planner_class_cost",
     "RANGE_BINS_M",
@@ -429,6 +432,101 @@ def cost_ranking(
         within_frame=conc / pairs if pairs else math.nan, pooled=pc / pp if pp else math.nan, per_pair=per_pair,
         group_mean_cost=means, cells=int(len(lv_all)),
     )  # fmt: skip
+
+
+CELL_KINDS: tuple[str, ...] = ("", "+soft", ":inflated")
+"""Suffixes of a cell's group name in :func:`ranking_by_cell_kind`: plain (the class's own cost, the cheapest any of
+its scored cells has), ``+soft`` (dearer than that: in the soft band beside a lethal cell), ``:inflated`` (a class
+with free cells, lethal here: inside the robot's inflation of an obstacle or curb)."""
+
+
+@dataclass(frozen=True)
+class PairKindScore:
+    """The within-frame pairs of one kind of cell pair (:func:`ranking_by_cell_kind`)."""
+
+    share: float
+    """Fraction of all scored pairs that are of this kind."""
+    concordance: float
+    """Fraction of them the learned cost orders as the hidden cost does (ties ½)."""
+    lost: float
+    """Misordered pairs of this kind as a fraction of all pairs: the kinds' ``lost`` add up to ``1 − within_frame``."""
+
+
+def ranking_by_cell_kind(
+    reward: Tensor | np.ndarray,
+    demos: DemoSet,
+    world_of: Callable[[str], RasterLayers],
+    *,
+    level_step: float = 0.25,
+    max_range_m: float | None = None,
+) -> dict[str, PairKindScore]:
+    """Where :func:`cost_ranking`'s within-frame pairs are won and lost, by what the two cells of a pair are.
+
+    Each FOV cell is named by its class group (:data:`CLASS_GROUPS`, ``"other"`` for unknown ground) and a suffix of
+    :data:`CELL_KINDS`, so ``"paved < paved+soft"`` holds the pairs of plain paving against paving in a curb's soft
+    band and ``"grass < dirt"`` those of plain grass against plain dirt. A pair is keyed cheaper cell first by the
+    hidden cost and scored exactly as :attr:`RankingReport.within_frame` scores it, so
+    ``1 − Σ lost == within_frame``.
+
+    Args:
+        reward: (N, H, W) learned reward of every window of ``demos``.
+        demos: the windows (their hidden ``cost``).
+        world_of: area name → world (for the terrain classes).
+        level_step: width of a true-cost level, cost per metre (as :func:`cost_ranking`).
+        max_range_m: only FOV cells closer to the robot than this; None: the whole FOV.
+
+    Returns:
+        ``{"a < b": PairKindScore}``, the kinds that lose most first.
+
+    Raises:
+        ValueError: ``reward`` does not match the windows, or ``max_range_m`` leaves no FOV cell.
+    """
+    from creste_lab.reward.bev_inputs import world_bev_terrain
+
+    r, fov = _reward_and_fov(reward, demos, "ranking_by_cell_kind", max_range_m)
+    cost = demos.require_cost("ranking_by_cell_kind")
+    names = [*CLASS_GROUPS, "other"]
+    group_of = class_group_index()
+    frames = []
+    base = np.full(256, np.inf)  # a class's own cost: the cheapest finite cost any of its cells has
+    for k, w in enumerate(demos.windows):
+        c = cost[k].numpy()[fov].astype(np.float64)
+        terr = world_bev_terrain(world_of(w.area), w.pose_xyyaw, demos.grid)[fov]
+        np.minimum.at(base, terr[np.isfinite(c)], c[np.isfinite(c)])
+        frames.append((c, terr, -r[k][fov].astype(np.float64)))
+    conc: dict[tuple[int, int], float] = {}
+    pairs: dict[tuple[int, int], float] = {}
+    for c, terr, p in frames:
+        lv = np.where(np.isfinite(c), np.round(c / level_step), np.inf)
+        g = group_of[terr]
+        b_t = base[terr]
+        kind = np.where(np.isfinite(b_t) & ~np.isfinite(c), 2, np.where(c > b_t + 1e-6, 1, 0))
+        code = np.where(g >= 0, g, len(names) - 1) * len(CELL_KINDS) + kind
+        present = np.unique(code)
+        for a in present:
+            la, pa = lv[code == a], p[code == a]
+            for b in present:
+                lb, pb = lv[code == b], p[code == b]
+                for level in np.unique(la):
+                    dearer = np.sort(pb[lb > level])
+                    if not len(dearer):
+                        continue
+                    cheaper = pa[la == level]
+                    below = np.searchsorted(dearer, cheaper, side="left")
+                    upto = np.searchsorted(dearer, cheaper, side="right")
+                    key = (int(a), int(b))
+                    conc[key] = conc.get(key, 0.0) + float((len(dearer) - upto).sum() + 0.5 * (upto - below).sum())
+                    pairs[key] = pairs.get(key, 0.0) + float(len(cheaper) * len(dearer))
+    total = sum(pairs.values())
+    if not total:
+        return {}
+
+    def name(code: int) -> str:
+        return names[code // len(CELL_KINDS)] + CELL_KINDS[code % len(CELL_KINDS)]
+
+    out = {f"{name(a)} < {name(b)}": PairKindScore(n / total, conc[(a, b)] / n, (n - conc[(a, b)]) / total)
+           for (a, b), n in pairs.items()}  # fmt: skip
+    return dict(sorted(out.items(), key=lambda kv: -kv[1].lost))
 
 
 RANGE_BINS_M: tuple[float, ...] = (0.0, 3.0, 6.0, 9.0, 12.0, 20.0)

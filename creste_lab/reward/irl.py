@@ -176,6 +176,7 @@ def counterfactual_ranking_loss(
     cf_levels: Tensor | None = None,
     between_weight: float = 0.0,
     between_push: str = "both",
+    between_raise: float = 0.0,
     margin: float = 0.0,
     shift: bool = False,
     per_cell: bool = False,
@@ -211,6 +212,9 @@ def counterfactual_ranking_loss(
             constant and the gradient reaches only the cells the worse candidate crosses and the better one
             does not: a road crossing is pushed below a grass cut without raising the grass or lowering the
             paving they share). The loss's value is the same in all three.
+        between_raise: β ∈ [0, 1], with ``between_push="exclusive"`` only: the cells the better candidate crosses
+            alone are raised with weight β (the worse one's are lowered with weight 1; shared cells stay untouched).
+            β = 0 is plain "exclusive"; β = 1 has the gradient of "both".
         margin: μ ≥ 0, reward per expert cell: the expert pairs ask for ``R_E − R_k ≥ μ · level_k`` (level 1
             without ``cf_levels``), i.e. ``softplus((R_k − R_E + μ·level_k) / τ)``: a rejected candidate must
             lose to the expert by a gap that grows with its severity, so a road crossing is ordered below a
@@ -241,6 +245,11 @@ def counterfactual_ranking_loss(
         raise ValueError(f"counterfactual_ranking_loss: temperature must be > 0, got {temperature}")
     if not margin >= 0:
         raise ValueError(f"counterfactual_ranking_loss: margin must be >= 0, got {margin}")
+    if not 0.0 <= between_raise <= 1.0:
+        raise ValueError(f"counterfactual_ranking_loss: between_raise must be in [0, 1], got {between_raise}")
+    if between_raise > 0 and between_push != "exclusive":
+        raise ValueError("counterfactual_ranking_loss: between_raise weighs the better candidate's own cells of "
+                         "between_push='exclusive'; 'both' raises them fully and 'worse' not at all")
     if per_cell and between_push == "exclusive":
         raise ValueError("counterfactual_ranking_loss: per_cell compares means over each trajectory's own cells, "
                          "which the shared cells of between_push='exclusive' do not split; use 'both' or 'worse'")
@@ -285,7 +294,8 @@ def counterfactual_ranking_loss(
             # [b, i, j]: the return of the cells i and j both cross; R_j − R_i is the same without them
             shared = torch.einsum("bihw,bjhw,bhw->bij", s, s, reward) / n_e[:, None, None]
             worse_only = r_k[:, None, :] - shared
-            better_only = (r_k[:, :, None] - shared).detach()
+            better_only = r_k[:, :, None] - shared
+            better_only = between_raise * better_only + (1.0 - between_raise) * better_only.detach()
             diff = (worse_only - better_only) / temperature
         else:
             better = r_k.detach() if between_push == "worse" else r_k
@@ -476,6 +486,7 @@ def irl_step(
                                            temperature=cfg.cf_rank_temperature, cf_levels=cf_levels,
                                            between_weight=cfg.cf_rank_between_weight,
                                            between_push=cfg.cf_rank_between_push,
+                                           between_raise=cfg.cf_rank_between_raise,
                                            margin=cfg.cf_rank_margin, shift=cfg.cf_rank_shift,
                                            per_cell=cfg.cf_rank_per_cell)  # fmt: skip
         loss = loss + cfg.cf_rank_weight * rank

@@ -178,6 +178,33 @@ class TestRankingLoss:
         assert float(g_both[2]) == pytest.approx(expert[2] - pair_grad)  # ... but the grass cut is raised
         assert float(g_worse[1]) == pytest.approx(expert[1] + pair_grad)  # "worse" lowers the shared paving
 
+    def test_exclusive_raise_weighs_the_better_candidates_own_cells(self) -> None:
+        # the cells of the test above: 0 expert, 1 shared paving, 2 grass cut only, 3 road only
+        e = torch.tensor([[[1.0, 0.0, 0.0, 0.0]]])
+        s = torch.tensor([[[[0.0, 1.0, 1.0, 0.0]], [[0.0, 1.0, 0.0, 1.0]]]])
+        w, lv = torch.ones(1, 2), torch.tensor([[1.0, 2.0]])
+        out = {}
+        for push, beta in (("both", 0.0), ("exclusive", 0.0), ("exclusive", 0.25), ("exclusive", 1.0)):
+            r = torch.tensor([[[0.0, 0.5, -1.0, -0.5]]], requires_grad=True)
+            loss = counterfactual_ranking_loss(r, e, s, w, temperature=1.0, cf_levels=lv, between_weight=1.0,
+                                               between_push=push, between_raise=beta)  # fmt: skip
+            loss.backward()
+            out[push, beta] = (float(loss.detach()), r.grad[0, 0].clone())
+        pair_grad = 1.0 / (1.0 + math.exp(-0.5))  # σ(0.5), as above
+        g0, g25, g1 = out["exclusive", 0.0][1], out["exclusive", 0.25][1], out["exclusive", 1.0][1]
+        assert [v for v, _ in out.values()] == pytest.approx([out["both", 0.0][0]] * 4)  # one value for all four
+        assert torch.allclose(g1, out["both", 0.0][1])  # β = 1: the gradient of "both"
+        assert float(g25[2]) == pytest.approx(float(g0[2]) - 0.25 * pair_grad)  # the grass cut raised by β
+        assert float(g25[1]) == pytest.approx(float(g0[1]))  # the shared paving untouched at every β
+        assert float(g25[3]) == pytest.approx(float(g0[3]))  # the road lowered fully at every β
+        with pytest.raises(ValueError, match="between_raise"):
+            counterfactual_ranking_loss(r, e, s, w, cf_levels=lv, between_weight=1.0, between_push="both", between_raise=0.5)
+        with pytest.raises(ValueError, match="between_raise"):
+            counterfactual_ranking_loss(r, e, s, w, cf_levels=lv, between_weight=1.0, between_push="exclusive",
+                                        between_raise=1.5)  # fmt: skip
+        with pytest.raises(ValueError, match="cf_rank_between_raise"):
+            IrlConfig(cf_rank_between_raise=0.5)
+
     def test_per_cell_compares_means_over_each_trajectorys_own_cells(self) -> None:
         e = torch.tensor([[[1.0, 1.0, 0.0, 0.0, 0.0]]])
         s = torch.tensor([[[[0.0, 1.0, 1.0, 1.0, 1.0]]]])  # a longer candidate: 4 cells against the expert's 2
