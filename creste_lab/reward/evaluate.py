@@ -435,9 +435,9 @@ def cost_ranking(
 
 
 CELL_KINDS: tuple[str, ...] = ("", "+soft", ":inflated")
-"""Suffixes of a cell's group name in :func:`ranking_by_cell_kind`: plain (the class's own cost, the cheapest any of
-its scored cells has), ``+soft`` (dearer than that: in the soft band beside a lethal cell), ``:inflated`` (a class
-with free cells, lethal here: inside the robot's inflation of an obstacle or curb)."""
+"""Suffixes of a cell's group name in :func:`ranking_by_cell_kind`: plain (at most its class's own cost level, the
+most common one among the class's cells), ``+soft`` (dearer than that: in the soft band beside a lethal cell),
+``:inflated`` (a class with free cells, lethal here: inside the robot's inflation of an obstacle or curb)."""
 
 
 @dataclass(frozen=True)
@@ -488,19 +488,24 @@ def ranking_by_cell_kind(
     names = [*CLASS_GROUPS, "other"]
     group_of = class_group_index()
     frames = []
-    base = np.full(256, np.inf)  # a class's own cost: the cheapest finite cost any of its cells has
     for k, w in enumerate(demos.windows):
         c = cost[k].numpy()[fov].astype(np.float64)
+        lv = np.where(np.isfinite(c), np.round(c / level_step), np.inf)
         terr = world_bev_terrain(world_of(w.area), w.pose_xyyaw, demos.grid)[fov]
-        np.minimum.at(base, terr[np.isfinite(c)], c[np.isfinite(c)])
-        frames.append((c, terr, -r[k][fov].astype(np.float64)))
+        frames.append((lv, terr, -r[k][fov].astype(np.float64)))
+    all_lv, all_t = np.concatenate([f[0] for f in frames]), np.concatenate([f[1] for f in frames])
+    base = np.full(256, np.inf)  # a class's own level: the most common finite one among its cells
+    for t in np.unique(all_t):
+        finite = all_lv[(all_t == t) & np.isfinite(all_lv)]
+        if len(finite):
+            values, counts = np.unique(finite, return_counts=True)
+            base[t] = values[np.argmax(counts)]
     conc: dict[tuple[int, int], float] = {}
     pairs: dict[tuple[int, int], float] = {}
-    for c, terr, p in frames:
-        lv = np.where(np.isfinite(c), np.round(c / level_step), np.inf)
+    for lv, terr, p in frames:
         g = group_of[terr]
         b_t = base[terr]
-        kind = np.where(np.isfinite(b_t) & ~np.isfinite(c), 2, np.where(c > b_t + 1e-6, 1, 0))
+        kind = np.where(np.isfinite(b_t) & ~np.isfinite(lv), 2, np.where(lv > b_t, 1, 0))
         code = np.where(g >= 0, g, len(names) - 1) * len(CELL_KINDS) + kind
         present = np.unique(code)
         for a in present:
