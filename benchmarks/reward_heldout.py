@@ -43,6 +43,7 @@ from creste_lab.reward.evaluate import (
     evaluate_reward,
     oracle_reward,
     planner_class_cost,
+    ranking_by_cell_kind,
 )
 from creste_lab.reward.msfcn import MultiScaleFCN
 from creste_lab.reward.train import load_checkpoint, predict_reward, train_reward_model
@@ -62,12 +63,14 @@ def _cpu() -> str:
 
 def _score(reward: torch.Tensor, held, cfg, anns, calibration: tuple[float, float] | None = None) -> dict:
     rk = cost_ranking(reward, held, cached_world)
+    kinds = ranking_by_cell_kind(reward, held, cached_world)  # where the within-frame pairs are lost
     ev = evaluate_reward(reward, held, cfg.irl, cached_world, annotations=anns, reason_levels=OPERATOR_LEVELS)
     out = {"within": rk.within_frame, "pooled": rk.pooled, "pairs": rk.per_pair, "group_cost": rk.group_mean_cost,
            "cf_acc": ev.cf_ranking_accuracy, "cf_surface": ev.cf_surface_accuracy, "cf_surface_pairs": ev.cf_surface_pairs,
            "cf_between": ev.cf_between_accuracy, "cf_between_pairs": ev.cf_between_pairs,
            "cf_operator": ev.cf_operator_accuracy, "cf_operator_pairs": ev.cf_operator_pairs,
-           "match": ev.expert_match_rate, "regret": ev.mean_regret, "lethal": ev.lethal_rate}  # fmt: skip
+           "match": ev.expert_match_rate, "regret": ev.mean_regret, "lethal": ev.lethal_rate,
+           "kinds": {k: {"share": v.share, "concordance": v.concordance, "lost": v.lost} for k, v in kinds.items()}}  # fmt: skip
     if calibration is not None:  # the class costs as the arc planner reads them, and the grass premium
         planner = planner_class_cost(reward, held, cached_world, calibration)
         out.update(planner_cost=planner,  # NaN where the held-out cells lack grass or paving
@@ -193,6 +196,13 @@ def main() -> None:
     print("\n| reward | " + " | ".join(pairs) + " |\n|---|" + "---|" * len(pairs))
     for name, runs in results.items():
         print(f"| {name} | " + " | ".join(f"{np.nanmean([r['pairs'][p] for r in runs]):.3f}" for p in pairs) + " |")
+    last = list(results)[-1]  # where its within-frame pairs are lost (reward.evaluate.ranking_by_cell_kind)
+    lost = {k: np.mean([r["kinds"].get(k, {"lost": 0.0})["lost"] for r in results[last]]) for k in results[last][0]["kinds"]}
+    print(f"\n| pair of cells ({last}) | share | concordance | lost |\n|---|---|---|---|")
+    for k in sorted(lost, key=lost.get, reverse=True)[:8]:
+        share = np.mean([r["kinds"][k]["share"] for r in results[last] if k in r["kinds"]])
+        conc = np.mean([r["kinds"][k]["concordance"] for r in results[last] if k in r["kinds"]])
+        print(f"| {k} | {share:.3f} | {conc:.3f} | {lost[k]:.4f} |")
 
 
 if __name__ == "__main__":
