@@ -142,8 +142,9 @@ def _lab() -> PresetConfig:
     1, offpath and road 2, lethal 3): on 3 seeds that orders held-out candidates 11.9 points better than Phase I
     (``cf_between`` 0.869 against 0.750; 9.5 points with lethal at 2) and needs as many held-out interventions as
     lethal at 2 (43 and 43 against Phase I's 39, intervals including 1) and fewer in distribution (17 against Phase
-    I's 25); over five seeds +11.7 points and 70 held-out interventions against Phase I's 75 (``docs/reward.md`` §3.1
-    and §5). The ``paper`` preset keeps α = 0.5, no ranking term and the cost-only operator.
+    I's 25); over five seeds +11.7 points, 144 held-out interventions against Phase I's 149 over two agent seeds and
+    33 against 50 in distribution (``docs/reward.md`` §3.1 and §5). The ``paper`` preset keeps α = 0.5, no ranking
+    term and the cost-only operator.
     """
     labels = LabelConfig(depth=DepthConfig(accumulate_scans=10), pca_components=64, static_horizon=8, elevation_horizon=4)
     rgbd = _encoder_for(labels, feature_channels=64, decoder_channels=96, depth_hidden=64, semantic_hidden=64)

@@ -187,7 +187,9 @@ class IrlConfig:
     candidate starts on and ranks cells 0.438 against 0.933 for "both"; kept for the comparison."""
     cf_rank_between_raise: float = 0.0
     """β ∈ [0, 1] of ``cf_rank_between_push="exclusive"``: the weight with which a between pair raises the cells
-    only the better candidate crosses (0: not at all; 1: as "both" does)."""
+    only the better candidate crosses (0: not at all; 1: as "both" does). Measured at β = 0.5 on 3 seeds
+    (``docs/reward.md`` §3.1): grass priced higher (premium 0.35 against 0.27) and held-out interventions level with
+    "both" (43 against 43), with 3.8 points less counterfactual ranking; kept for the comparison."""
     cf_rank_margin: float = 0.0
     """μ of the ranking term's expert pairs, reward per expert cell: a rejected candidate of severity ℓ must lose
     to the expert by μ·ℓ before its pair stops pushing (0 = plain Bradley–Terry)."""
