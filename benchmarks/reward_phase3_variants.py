@@ -94,11 +94,11 @@ def _reason_map(ap: argparse.ArgumentParser, flag: str, spec: str, cast) -> dict
         ap.error(f"{flag}: expected reason=value,..., got {spec!r}")
 
 
-def _order_costly(train, store, weights, reason_levels, levels, bin_width: float) -> None:
+def _order_costly(train, store, operator: WorldAnnotator, weights, reason_levels, levels, bin_width: float) -> None:
     """Raise each level-1 rejection by ``q / 20`` (q = its cost-ratio bin, < 20) in place, so the ranking term's
     between pairs order two costly detours of a window by the operator's own cost."""
-    from creste_lab.reward.active import _rejected
-    operator = WorldAnnotator(cached_world, get_reward_preset("lab", quick=False).annotator)
+    from creste_lab.reward.active import _rejected  # the rows counterfactual_paths laid out, in its order
+
     anns = store.load_many([train.key(k) for k in range(len(train))])
     bins = []
     for k in range(len(train)):
@@ -227,7 +227,8 @@ def main() -> None:
         paths, weights_k, levels = counterfactual_paths(train, store, reason_weights=weights,
                                                         reason_levels=reason_levels)  # fmt: skip
         if args.cost_order is not None:
-            _order_costly(train, store, weights, reason_levels, levels, args.cost_order)
+            _order_costly(train, store, WorldAnnotator(cached_world, cfg.annotator), weights, reason_levels, levels,
+                          args.cost_order)  # fmt: skip
     if args.repeat > 1:
         idx = torch.cat([torch.arange(len(train))] + [torch.nonzero(has).flatten()] * (args.repeat - 1))
         train, visits = train.subset(idx.tolist()), visits[idx]

@@ -318,18 +318,28 @@ def pairwise_auc(low: np.ndarray, high: np.ndarray) -> float:
     return float((left + 0.5 * (right - left)).sum() / (len(a) * len(b)))
 
 
-def _concordance(cost_true: np.ndarray, cost_pred: np.ndarray, levels: np.ndarray) -> tuple[float, float]:
-    """(concordant pairs, pairs) among cells of different true-cost level (ties in prediction: ½)."""
-    groups = [cost_pred[cost_true == lv] for lv in levels]
-    groups = [np.sort(g) for g in groups if len(g)]
+def _cost_levels(cost: np.ndarray, level_step: float) -> np.ndarray:
+    """True costs as levels of ``level_step`` (lethal = +inf, the top level)."""
+    return np.where(np.isfinite(cost), np.round(cost / level_step), np.inf)
+
+
+def _concordance(level_a: np.ndarray, pred_a: np.ndarray, level_b: np.ndarray | None = None,
+                 pred_b: np.ndarray | None = None) -> tuple[float, float]:  # fmt: skip
+    """(concordant pairs, pairs) over the pairs of a cell of ``a`` and a cell of ``b`` of a higher true-cost level:
+    concordant when the predicted cost of the ``a`` cell is the lower (a tie counts ½). ``b`` defaults to ``a``:
+    every pair of cells of different level."""
+    if level_b is None or pred_b is None:
+        level_b, pred_b = level_a, pred_a
     conc = pairs = 0.0
-    for i in range(len(groups)):
-        for j in range(i + 1, len(groups)):
-            a, b = groups[i], groups[j]
-            left = np.searchsorted(a, b, side="left").astype(np.float64)
-            right = np.searchsorted(a, b, side="right").astype(np.float64)
-            conc += float((left + 0.5 * (right - left)).sum())
-            pairs += float(len(a) * len(b))
+    for level in np.unique(level_b):
+        cheaper = np.sort(pred_a[level_a < level])
+        if not len(cheaper):
+            continue
+        dearer = pred_b[level_b == level]
+        left = np.searchsorted(cheaper, dearer, side="left").astype(np.float64)
+        right = np.searchsorted(cheaper, dearer, side="right").astype(np.float64)
+        conc += float((left + 0.5 * (right - left)).sum())
+        pairs += float(len(cheaper) * len(dearer))
     return conc, pairs
 
 
@@ -411,10 +421,9 @@ def cost_ranking(
     group_of = class_group_index()
     names = list(CLASS_GROUPS)
     for k, w in enumerate(demos.windows):
-        c = cost[k].numpy()[fov].astype(np.float64)
-        lv = np.where(np.isfinite(c), np.round(c / level_step), np.inf)
+        lv = _cost_levels(cost[k].numpy()[fov].astype(np.float64), level_step)
         p = -r[k][fov].astype(np.float64)
-        dc, dp = _concordance(lv, p, np.unique(lv))
+        dc, dp = _concordance(lv, p)
         conc, pairs = conc + dc, pairs + dp
         terr = world_bev_terrain(world_of(w.area), w.pose_xyyaw, demos.grid)[fov]
         all_true.append(lv)
@@ -423,7 +432,7 @@ def cost_ranking(
     lv_all, p_all, g_all = np.concatenate(all_true), np.concatenate(all_pred), np.concatenate(all_group)
     rng = np.random.default_rng(seed)
     sub = rng.choice(len(lv_all), size=min(pooled_cells, len(lv_all)), replace=False)
-    pc, pp = _concordance(lv_all[sub], p_all[sub], np.unique(lv_all[sub]))
+    pc, pp = _concordance(lv_all[sub], p_all[sub])
     per_pair = {}
     for a, b in _GROUP_PAIRS:
         per_pair[f"{a}<{b}"] = pairwise_auc(p_all[g_all == names.index(a)], p_all[g_all == names.index(b)])
@@ -489,8 +498,7 @@ def ranking_by_cell_kind(
     group_of = class_group_index()
     frames = []
     for k, w in enumerate(demos.windows):
-        c = cost[k].numpy()[fov].astype(np.float64)
-        lv = np.where(np.isfinite(c), np.round(c / level_step), np.inf)
+        lv = _cost_levels(cost[k].numpy()[fov].astype(np.float64), level_step)
         terr = world_bev_terrain(world_of(w.area), w.pose_xyyaw, demos.grid)[fov]
         frames.append((lv, terr, -r[k][fov].astype(np.float64)))
     all_lv, all_t = np.concatenate([f[0] for f in frames]), np.concatenate([f[1] for f in frames])
@@ -507,21 +515,13 @@ def ranking_by_cell_kind(
         b_t = base[terr]
         kind = np.where(np.isfinite(b_t) & ~np.isfinite(lv), 2, np.where(lv > b_t, 1, 0))
         code = np.where(g >= 0, g, len(names) - 1) * len(CELL_KINDS) + kind
-        present = np.unique(code)
-        for a in present:
-            la, pa = lv[code == a], p[code == a]
-            for b in present:
-                lb, pb = lv[code == b], p[code == b]
-                for level in np.unique(la):
-                    dearer = np.sort(pb[lb > level])
-                    if not len(dearer):
-                        continue
-                    cheaper = pa[la == level]
-                    below = np.searchsorted(dearer, cheaper, side="left")
-                    upto = np.searchsorted(dearer, cheaper, side="right")
-                    key = (int(a), int(b))
-                    conc[key] = conc.get(key, 0.0) + float((len(dearer) - upto).sum() + 0.5 * (upto - below).sum())
-                    pairs[key] = pairs.get(key, 0.0) + float(len(cheaper) * len(dearer))
+        cells = {int(c): (lv[code == c], p[code == c]) for c in np.unique(code)}
+        for a, (la, pa) in cells.items():
+            for b, (lb, pb) in cells.items():
+                dc, dp = _concordance(la, pa, lb, pb)
+                if dp:
+                    conc[a, b] = conc.get((a, b), 0.0) + dc
+                    pairs[a, b] = pairs.get((a, b), 0.0) + dp
     total = sum(pairs.values())
     if not total:
         return {}
