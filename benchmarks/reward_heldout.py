@@ -107,6 +107,8 @@ def main() -> None:
     ap.add_argument("--phase3-init", choices=("scratch", "warm"), default=None,
                     help="Phase III from a fresh network or from Phase I (default: the preset's)")
     ap.add_argument("--phase3-alpha", type=float, default=None, help="alpha of Phase III (default: the preset's)")
+    ap.add_argument("--grad-penalty", type=float, default=None,
+                    help="IrlConfig.grad_penalty_weight of both phases (default: the preset's)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--work", type=Path, default=Path.home() / ".cache" / "creste_lab" / "reward_heldout")
     ap.add_argument("--out", type=Path, default=Path("reward_heldout.json"))
@@ -134,7 +136,8 @@ def main() -> None:
         active = dataclasses.replace(active, phase3_init=args.phase3_init)
     if args.cf_expert_margin is not None:
         active = dataclasses.replace(active, cf_expert_margin_cells=args.cf_expert_margin)
-    cfg = dataclasses.replace(cfg, demos=demos_cfg, active=active)
+    irl = cfg.irl if args.grad_penalty is None else dataclasses.replace(cfg.irl, grad_penalty_weight=args.grad_penalty)
+    cfg = dataclasses.replace(cfg, demos=demos_cfg, active=active, irl=irl)
     spec = reward_grid(get_preset("lab").bev)
     t0 = time.perf_counter()
     held, anns = heldout_windows(cfg, demos_cfg, args.heldout_windows)

@@ -161,6 +161,8 @@ def main() -> None:
                     help="order the 'costly'-only rejections of a window among themselves by the operator's cost ratio "
                          "to the expert, in bins of this width (e.g. 0.1; default: off)")
     ap.add_argument("--warm", action="store_true", help="start Phase III from the seed's Phase I network (default: from scratch)")
+    ap.add_argument("--smooth", type=float, default=None, help="IrlConfig.smooth_weight (default: the preset's)")
+    ap.add_argument("--grad-penalty", type=float, default=None, help="IrlConfig.grad_penalty_weight (default: the preset's)")
     ap.add_argument("--epochs", type=int, default=4, help="Phase III epochs")
     ap.add_argument("--save", type=Path, default=None, help="write the Phase III checkpoint here")
     ap.add_argument("--out", type=Path, required=True)
@@ -217,6 +219,7 @@ def main() -> None:
     ranking = {"cf_rank_weight": args.rank_weight, "cf_rank_temperature": args.rank_temperature,
                "cf_rank_between_push": args.rank_push, "cf_rank_between_weight": args.rank_between,
                "cf_rank_margin": args.rank_margin, "cf_rank_between_raise": args.rank_raise,
+               "smooth_weight": args.smooth, "grad_penalty_weight": args.grad_penalty,
                "cf_rank_shift": None if args.rank_shift is None else bool(args.rank_shift),
                "cf_rank_per_cell": None if args.rank_per_cell is None else bool(args.rank_per_cell)}  # fmt: skip
     irl3 = dataclasses.replace(irl3, **{k: v for k, v in ranking.items() if v is not None})
