@@ -136,7 +136,10 @@ def main() -> None:
         active = dataclasses.replace(active, phase3_init=args.phase3_init)
     if args.cf_expert_margin is not None:
         active = dataclasses.replace(active, cf_expert_margin_cells=args.cf_expert_margin)
-    irl = cfg.irl if args.grad_penalty is None else dataclasses.replace(cfg.irl, grad_penalty_weight=args.grad_penalty)
+    irl = cfg.irl
+    if args.grad_penalty is not None:  # both phases: Phase III's own weight (ActiveConfig) no longer overrides it
+        irl = dataclasses.replace(cfg.irl, grad_penalty_weight=args.grad_penalty)
+        active = dataclasses.replace(active, phase3_grad_penalty_weight=None)
     cfg = dataclasses.replace(cfg, demos=demos_cfg, active=active, irl=irl)
     spec = reward_grid(get_preset("lab").bev)
     t0 = time.perf_counter()

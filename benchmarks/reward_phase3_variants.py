@@ -11,9 +11,10 @@ Run ``python benchmarks/reward_heldout.py --epochs 4 --routes-per-area 4 --selec
     python benchmarks/reward_phase3_variants.py --seed 1 --select 400 --store S1_400 --rank-between 0 --out s1_B.json
 
 Each run rebuilds the seed's training windows and the 300 held-out windows exactly as ``reward_heldout.py`` does,
-trains Phase III from scratch (the lab preset's Phase III settings, 4 epochs, initialisation
-``torch.Generator().manual_seed(init)``, ``init`` = seed by default) and writes the held-out scores of
-``reward_heldout.py`` to ``--out``. The lab preset's Phase III is now the ranking term with severity pairs (α = 0);
+trains Phase III from scratch (the lab preset's Phase III settings, ``creste_lab.reward.active.phase3_irl``,
+4 epochs, initialisation ``torch.Generator().manual_seed(init)``, ``init`` = seed by default) and writes the held-out
+scores of ``reward_heldout.py`` to ``--out``. The lab preset's Phase III is now the ranking term with severity pairs
+(α = 0);
 the α-mix runs of the diagnosis log are ``--alpha 0.5 --rank-weight 0``. It also prints
 where the rejected candidates put their weight: the share of ρ_S inside the field of view and, by the first static
 class present in a cell, its share per class. The log of the study is in
@@ -39,6 +40,7 @@ from creste_lab.reward.active import (
     annotate_windows,
     counterfactual_paths,
     counterfactual_visits,
+    phase3_irl,
     select_for_annotation,
 )
 from creste_lab.reward.annotations import BAD, AnnotationStore
@@ -162,7 +164,8 @@ def main() -> None:
                          "to the expert, in bins of this width (e.g. 0.1; default: off)")
     ap.add_argument("--warm", action="store_true", help="start Phase III from the seed's Phase I network (default: from scratch)")
     ap.add_argument("--smooth", type=float, default=None, help="IrlConfig.smooth_weight (default: the preset's)")
-    ap.add_argument("--grad-penalty", type=float, default=None, help="IrlConfig.grad_penalty_weight (default: the preset's)")
+    ap.add_argument("--grad-penalty", type=float, default=None,
+                    help="IrlConfig.grad_penalty_weight of Phase III (default: the preset's Phase III weight)")
     ap.add_argument("--epochs", type=int, default=4, help="Phase III epochs")
     ap.add_argument("--save", type=Path, default=None, help="write the Phase III checkpoint here")
     ap.add_argument("--out", type=Path, required=True)
@@ -214,8 +217,8 @@ def main() -> None:
     shares = _rho_s_shares(visits, has, train.features, spec.fov_mask())
     print(f"{int(has.sum())} windows with counterfactuals; rho_S in the FOV {shares['in_fov']:.3f}, by class "
           f"{shares['by_class']}", flush=True)  # fmt: skip
-    irl3 = dataclasses.replace(cfg.irl, alpha=cfg.active.phase3_alpha if args.alpha is None else args.alpha,
-                               epochs=args.epochs)  # fmt: skip
+    irl3 = phase3_irl(cfg, epochs=args.epochs)
+    irl3 = irl3 if args.alpha is None else dataclasses.replace(irl3, alpha=args.alpha)
     ranking = {"cf_rank_weight": args.rank_weight, "cf_rank_temperature": args.rank_temperature,
                "cf_rank_between_push": args.rank_push, "cf_rank_between_weight": args.rank_between,
                "cf_rank_margin": args.rank_margin, "cf_rank_between_raise": args.rank_raise,

@@ -143,8 +143,12 @@ def _lab() -> PresetConfig:
     (``cf_between`` 0.869 against 0.750; 9.5 points with lethal at 2) and needs as many held-out interventions as
     lethal at 2 (43 and 43 against Phase I's 39, intervals including 1) and fewer in distribution (17 against Phase
     I's 25); over five seeds +11.7 points, 144 held-out interventions against Phase I's 149 over two agent seeds and
-    33 against 50 in distribution (``docs/reward.md`` §3.1 and §5). The ``paper`` preset keeps α = 0.5, no ranking
-    term and the cost-only operator.
+    33 against 50 in distribution (``docs/reward.md`` §3.1 and §5). Phase III weighs the gradient penalty 0.01 (the
+    reference code's value; Phase I keeps the paper's 1): at 1 it holds every cell's sensitivity to its inputs at 1
+    and caps the contrast across curbs' soft bands and between the classes the expert avoids, which the labels would
+    otherwise order. With the same Phase I and labels, held-out within-frame ranking 0.920 against 0.891 over five
+    seeds (``docs/reward.md`` §3.2). The ``paper`` preset keeps α = 0.5, no ranking term, the paper's penalty weight
+    in both phases and the cost-only operator.
     """
     labels = LabelConfig(depth=DepthConfig(accumulate_scans=10), pca_components=64, static_horizon=8, elevation_horizon=4)
     rgbd = _encoder_for(labels, feature_channels=64, decoder_channels=96, depth_hidden=64, semantic_hidden=64)
@@ -172,7 +176,7 @@ def _lab() -> PresetConfig:
             counterfactuals=CounterfactualConfig(offset_mean_m=2.0, offset_std_m=1.0),
             annotator=AnnotatorConfig(offpath_run_m=5.0),
             active=ActiveConfig(phase1_epochs=4, phase3_epochs=4, select_hausdorff_m=0.0, max_selected=400,
-                                reason_weights=(("costly", 0.25),), phase3_alpha=0.0,
+                                reason_weights=(("costly", 0.25),), phase3_alpha=0.0, phase3_grad_penalty_weight=0.01,
                                 reason_levels=(("costly", 1), ("offpath", 2), ("road", 2), ("lethal", 3))),  # fmt: skip
         ),
     )

@@ -18,7 +18,13 @@ import torch
 
 from creste_lab.data.atomic import atomic_save_json
 from creste_lab.presets import PresetConfig, preset_config
-from creste_lab.reward.active import annotate_windows, counterfactual_inputs, run_active_learning, select_for_annotation
+from creste_lab.reward.active import (
+    annotate_windows,
+    counterfactual_inputs,
+    phase3_irl,
+    run_active_learning,
+    select_for_annotation,
+)
 from creste_lab.reward.annotations import AnnotationStore
 from creste_lab.reward.annotator import WorldAnnotator
 from creste_lab.reward.config import RewardConfig, get_reward_preset, reward_grid
@@ -68,7 +74,8 @@ def train_reward(
         out: Folder for ``reward.safetensors``, ``reward.json``, ``metrics.csv`` and ``config.json``.
         preset: Pipeline preset, 'lab' or 'paper' (reward grid and network widths).
         areas: Training areas (default: every 'train' area).
-        alpha: Counterfactual weight α (default: 0 without annotations, the preset's Phase III α with).
+        alpha: Counterfactual weight α (default: 0 without annotations, the preset's Phase III α with; with
+            annotations the other settings are Phase III's too, its gradient-penalty weight included).
         epochs: Training epochs (default: the preset's).
         annotations: An annotation store folder (`creste-lab counterfactuals` output).
         max_windows: Use at most this many windows (a seeded random subset).
@@ -83,7 +90,8 @@ def train_reward(
     cfg = _config(tree, quick)
     if alpha is None:
         alpha = cfg.active.phase3_alpha if annotations is not None else 0.0
-    irl = dataclasses.replace(cfg.irl, alpha=alpha, epochs=cfg.irl.epochs if epochs is None else epochs)
+    base = cfg.irl if annotations is None else phase3_irl(cfg)  # with labels: Phase III's settings (penalty weight)
+    irl = dataclasses.replace(base, alpha=alpha, epochs=cfg.irl.epochs if epochs is None else epochs)
     demos = load_demos(tree, tuple(areas) or tuple(area_names("train")), cfg, seed=seed, max_windows=max_windows)
     cf_kwargs: dict = {}
     if annotations is not None:

@@ -47,6 +47,7 @@ __all__ = [
     "counterfactual_paths",
     "counterfactual_visits",
     "phase1_irl",
+    "phase3_irl",
     "run_active_learning",
 ]
 
@@ -319,6 +320,16 @@ def phase1_irl(cfg: RewardConfig) -> IrlConfig:
     return dataclasses.replace(cfg.irl, alpha=0.0, epochs=cfg.active.phase1_epochs)
 
 
+def phase3_irl(cfg: RewardConfig, *, epochs: int | None = None) -> IrlConfig:
+    """Phase III's training settings: ``cfg.irl`` with ``cfg.active``'s Phase III α, its gradient-penalty weight
+    (when set) and ``epochs`` (default ``cfg.active.phase3_epochs``). Every retraining with counterfactual labels
+    uses it: the loop, ``train-reward --annotations``, the viewer's retrain."""
+    a = cfg.active
+    gp = cfg.irl.grad_penalty_weight if a.phase3_grad_penalty_weight is None else a.phase3_grad_penalty_weight
+    return dataclasses.replace(cfg.irl, alpha=a.phase3_alpha, epochs=a.phase3_epochs if epochs is None else epochs,
+                               grad_penalty_weight=gp)  # fmt: skip
+
+
 def run_active_learning(
     demos: DemoSet,
     cfg: RewardConfig,
@@ -363,7 +374,7 @@ def run_active_learning(
         if a.policy_candidates and annotator is not None:
             n_pol = annotate_policy_paths(demos, idx, paths, store, annotator=annotator)
             logger.info("round %d: the policy's own path added to %d annotations", i, n_pol)
-        irl3 = dataclasses.replace(cfg.irl, alpha=a.phase3_alpha, epochs=a.phase3_epochs)
+        irl3 = phase3_irl(cfg)
         cf = counterfactual_inputs(demos, store, cfg, irl=irl3)
         logger.info("round %d: %d selected (%d new), %d windows with bad counterfactuals", i, len(idx), n_new,
                     int(cf.has_cf.sum()))  # fmt: skip

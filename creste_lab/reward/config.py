@@ -393,6 +393,11 @@ class ActiveConfig:
     phase3_init: str = "scratch"
     """``"scratch"``: Phase III retrains a fresh network (paper); ``"warm"``: it continues from the loop's
     current reward (Phase I in round 0), keeping what the demonstrations taught."""
+    phase3_grad_penalty_weight: float | None = None
+    """α_reg of Phase III (:attr:`IrlConfig.grad_penalty_weight` for the retraining with counterfactuals); ``None``:
+    the same as Phase I's. The penalty pulls every cell's sensitivity to its inputs towards 1, a prior that stands in
+    for data where the demonstrations say nothing; where the operator's labels order the classes, a weaker one lets
+    them (``docs/reward.md`` §3.2)."""
     reason_weights: tuple[tuple[str, float], ...] = ()
     """Weight of a rejected counterfactual per rejection reason, e.g. ``(("costly", 0.25),)``; empty = every
     rejected trajectory weighs 1, as the reference (:func:`~creste_lab.reward.active.counterfactual_visits`)."""
@@ -408,6 +413,9 @@ class ActiveConfig:
     def __post_init__(self) -> None:
         if self.phase3_init not in ("scratch", "warm"):
             raise ValueError(f"ActiveConfig.phase3_init must be 'scratch' or 'warm', got {self.phase3_init!r}")
+        if self.phase3_grad_penalty_weight is not None and not self.phase3_grad_penalty_weight >= 0:
+            raise ValueError(f"ActiveConfig.phase3_grad_penalty_weight must be None or >= 0, "
+                             f"got {self.phase3_grad_penalty_weight}")
 
 
 @dataclass(frozen=True)

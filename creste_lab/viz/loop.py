@@ -81,7 +81,7 @@ def make_retrain(root: str | Path, sequence: str, *, preset: str | PresetConfig 
         trained network).
     """
     from creste_lab.presets import preset_config
-    from creste_lab.reward.active import counterfactual_inputs
+    from creste_lab.reward.active import counterfactual_inputs, phase3_irl
     from creste_lab.reward.config import get_reward_preset, reward_grid
     from creste_lab.reward.train import train_reward_model
 
@@ -111,7 +111,7 @@ def make_retrain(root: str | Path, sequence: str, *, preset: str | PresetConfig 
     def retrain(store: AnnotationStore) -> dict[str, BevProvider]:
         annotated = {f for s, f in store.keys() if s == sequence}
         demos = windows(tuple(sorted(set(every_frames) | annotated)))
-        irl = dataclasses.replace(cfg.irl, alpha=cfg.active.phase3_alpha, epochs=cfg.irl.epochs if epochs is None else epochs)
+        irl = phase3_irl(cfg, epochs=cfg.irl.epochs if epochs is None else epochs)
         cf = counterfactual_inputs(demos, store, cfg, irl=irl)
         if not bool(cf.has_cf.any()):
             irl = dataclasses.replace(irl, alpha=0.0)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -15,6 +16,8 @@ from creste_lab.reward.active import (
     annotate_policy_paths,
     annotate_windows,
     counterfactual_visits,
+    phase1_irl,
+    phase3_irl,
     run_active_learning,
     select_for_annotation,
 )
@@ -244,6 +247,22 @@ class TestActive:
         assert res.rounds[0].deviation_m.shape == (len(street_demos),)
         assert (tmp_path / "phase1" / "reward.safetensors").is_file() and (tmp_path / "round0" / "reward.json").is_file()
         assert res.final is res.rounds[0].train and res.final.model is not res.phase1.model
+        # each phase trained with its own gradient-penalty weight (the lab preset: Phase I the paper's 1, Phase III 0.01)
+        stored = {p: json.loads((tmp_path / p / "reward.json").read_text())["extra"]["irl"] for p in ("phase1", "round0")}
+        assert stored["phase1"]["grad_penalty_weight"] == FAST.grad_penalty_weight == 1.0
+        assert stored["round0"]["grad_penalty_weight"] == base.active.phase3_grad_penalty_weight == 0.01
+        assert stored["phase1"]["alpha"] == 0.0 and stored["round0"]["alpha"] == base.active.phase3_alpha
+
+    def test_phase3_settings(self) -> None:
+        lab, paper = get_reward_preset("lab", quick=False), get_reward_preset("paper", quick=False)
+        p1, p3 = phase1_irl(lab), phase3_irl(lab)
+        assert (p1.grad_penalty_weight, p3.grad_penalty_weight) == (1.0, 0.01)
+        assert (p1.alpha, p3.alpha, p3.epochs, phase3_irl(lab, epochs=2).epochs) == (0.0, 0.0, lab.active.phase3_epochs, 2)
+        # every other field is cfg.irl's: only alpha, epochs and the penalty weight differ
+        assert dataclasses.replace(p3, grad_penalty_weight=1.0, alpha=lab.irl.alpha, epochs=lab.irl.epochs) == lab.irl
+        assert phase3_irl(paper).grad_penalty_weight == paper.irl.grad_penalty_weight == 1.0  # None: Phase I's weight
+        with pytest.raises(ValueError, match="phase3_grad_penalty_weight"):
+            dataclasses.replace(lab.active, phase3_grad_penalty_weight=-0.1)
 
     def test_the_policys_own_path_is_labelled_and_appended(self, street_demos, street_crop, tmp_path) -> None:
         cfg = get_reward_preset("lab", quick=True)
