@@ -72,7 +72,10 @@ def make_retrain(root: str | Path, sequence: str, *, preset: str | PresetConfig 
         every: a window starts at every ``every``-th frame.
         name: the returned layer's name.
         features: ``window → (C, H, W)`` reward input of a training window (default: the ground-truth
-            structured BEV of the world crop), e.g. the encoder's ``y_bev`` cut to the reward grid.
+            structured BEV of the world crop), e.g. the encoder's ``y_bev`` cut to the reward grid. With other
+            inputs than the ground truth, Phase III keeps Phase I's gradient-penalty weight (as
+            ``runtime.weights.train_runtime_reward`` does): the preset's Phase III weight was measured on
+            ground-truth class inputs only.
         frame_features: ``frame → (C, H, W)`` the same input for any frame, for the returned layer; needed with ``features``.
         init: ``() → reward network`` to continue training (e.g. the shipped reward); default: a fresh MS-FCN.
 
@@ -112,6 +115,8 @@ def make_retrain(root: str | Path, sequence: str, *, preset: str | PresetConfig 
         annotated = {f for s, f in store.keys() if s == sequence}
         demos = windows(tuple(sorted(set(every_frames) | annotated)))
         irl = phase3_irl(cfg, epochs=cfg.irl.epochs if epochs is None else epochs)
+        if features is not None:  # Phase III's own penalty weight was measured on ground-truth class inputs only
+            irl = dataclasses.replace(irl, grad_penalty_weight=cfg.irl.grad_penalty_weight)
         cf = counterfactual_inputs(demos, store, cfg, irl=irl)
         if not bool(cf.has_cf.any()):
             irl = dataclasses.replace(irl, alpha=0.0)
