@@ -218,8 +218,7 @@ def main() -> None:
     print(f"{int(has.sum())} windows with counterfactuals; rho_S in the FOV {shares['in_fov']:.3f}, by class "
           f"{shares['by_class']}", flush=True)  # fmt: skip
     irl3 = phase3_irl(cfg, epochs=args.epochs)
-    irl3 = irl3 if args.alpha is None else dataclasses.replace(irl3, alpha=args.alpha)
-    ranking = {"cf_rank_weight": args.rank_weight, "cf_rank_temperature": args.rank_temperature,
+    ranking = {"alpha": args.alpha, "cf_rank_weight": args.rank_weight, "cf_rank_temperature": args.rank_temperature,
                "cf_rank_between_push": args.rank_push, "cf_rank_between_weight": args.rank_between,
                "cf_rank_margin": args.rank_margin, "cf_rank_between_raise": args.rank_raise,
                "smooth_weight": args.smooth, "grad_penalty_weight": args.grad_penalty,

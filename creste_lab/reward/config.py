@@ -454,6 +454,13 @@ class RewardConfig:
                 raise ValueError(f"RewardConfig: unknown section {key!r}")
         return cls(**kwargs)
 
+    def for_encoder_inputs(self) -> RewardConfig:
+        """The same config for a reward that reads the encoder's ``y_bev`` (or any input but the ground-truth
+        classes): Phase III keeps Phase I's gradient-penalty weight. ``active.phase3_grad_penalty_weight`` was chosen
+        on ground-truth one-hot classes; on the encoder's continuous features it is unmeasured, and there a person's
+        drawn detours moved the reward less with the lab preset's 0.01 (``tests/test_own_data.py``)."""
+        return dataclasses.replace(self, active=dataclasses.replace(self.active, phase3_grad_penalty_weight=None))
+
     def quick(self) -> RewardConfig:
         """The same config with the quick settings used under ``CRESTE_LAB_FAST=1`` (tests, notebooks)."""
         return dataclasses.replace(

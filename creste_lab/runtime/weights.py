@@ -172,8 +172,9 @@ def train_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str 
       ``to_label`` for the next labelling session. Windows start at every ``every``-th frame and at every frame the
       store annotates, so each label is used.
 
-    Phase III trains with Phase I's gradient-penalty weight here, not the preset's own Phase III weight
-    (``ActiveConfig.phase3_grad_penalty_weight``), which was measured on ground-truth class inputs only.
+    Phase III trains with Phase I's gradient-penalty weight here (:meth:`RewardConfig.for_encoder_inputs
+    <creste_lab.reward.config.RewardConfig.for_encoder_inputs>`): the preset's own Phase III weight was measured on
+    ground-truth class inputs only.
 
     Args:
         encoder_dir: an encoder export (the one the runtime will run).
@@ -204,13 +205,9 @@ def train_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str 
     out = Path(out_dir)
     # Perception only, in fp32 on every machine: the reward's training features do not depend on the CPU.
     pipe = CrestePipeline.from_exports(encoder_dir, None, RuntimeConfig(precision="fp32"))
-    cfg = get_reward_preset(tree, quick=quick)
-    # Phase III's own gradient-penalty weight (the lab preset's 0.01) was chosen on ground-truth one-hot classes. On
-    # the encoder's continuous y_bev it is unmeasured, and there a person's drawn detours moved the reward less with it
-    # (tests/test_own_data.py): Phase III keeps Phase I's weight here.
-    active = dataclasses.replace(cfg.active, phase3_grad_penalty_weight=None,
-                                 rounds=cfg.active.rounds if rounds is None else rounds)  # fmt: skip
-    cfg = dataclasses.replace(cfg, active=active)
+    cfg = get_reward_preset(tree, quick=quick).for_encoder_inputs()
+    if rounds is not None:
+        cfg = dataclasses.replace(cfg, active=dataclasses.replace(cfg.active, rounds=rounds))
     store = AnnotationStore(out / "annotations")
     if annotations is not None:
         given = AnnotationStore(annotations)

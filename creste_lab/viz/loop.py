@@ -73,9 +73,8 @@ def make_retrain(root: str | Path, sequence: str, *, preset: str | PresetConfig 
         name: the returned layer's name.
         features: ``window → (C, H, W)`` reward input of a training window (default: the ground-truth
             structured BEV of the world crop), e.g. the encoder's ``y_bev`` cut to the reward grid. With other
-            inputs than the ground truth, Phase III keeps Phase I's gradient-penalty weight (as
-            ``runtime.weights.train_runtime_reward`` does): the preset's Phase III weight was measured on
-            ground-truth class inputs only.
+            inputs than the ground truth, the retrain uses ``RewardConfig.for_encoder_inputs()`` (Phase III keeps
+            Phase I's gradient-penalty weight), as ``runtime.weights.train_runtime_reward`` does.
         frame_features: ``frame → (C, H, W)`` the same input for any frame, for the returned layer; needed with ``features``.
         init: ``() → reward network`` to continue training (e.g. the shipped reward); default: a fresh MS-FCN.
 
@@ -91,7 +90,7 @@ def make_retrain(root: str | Path, sequence: str, *, preset: str | PresetConfig 
     if (features is None) != (frame_features is None):
         raise ValueError("make_retrain: give features and frame_features together (training and display inputs)")
     tree = preset_config(preset)
-    cfg = get_reward_preset(tree)
+    cfg = get_reward_preset(tree) if features is None else get_reward_preset(tree).for_encoder_inputs()
     spec = reward_grid(tree.pipeline.bev)
     every_frames = range(0, len(CodaDataset(root).poses(sequence).T_world_body), every)
     demo_sets: dict[tuple[int, ...], DemoSet] = {}  # the last window set built
@@ -115,8 +114,6 @@ def make_retrain(root: str | Path, sequence: str, *, preset: str | PresetConfig 
         annotated = {f for s, f in store.keys() if s == sequence}
         demos = windows(tuple(sorted(set(every_frames) | annotated)))
         irl = phase3_irl(cfg, epochs=cfg.irl.epochs if epochs is None else epochs)
-        if features is not None:  # Phase III's own penalty weight was measured on ground-truth class inputs only
-            irl = dataclasses.replace(irl, grad_penalty_weight=cfg.irl.grad_penalty_weight)
         cf = counterfactual_inputs(demos, store, cfg, irl=irl)
         if not bool(cf.has_cf.any()):
             irl = dataclasses.replace(irl, alpha=0.0)
