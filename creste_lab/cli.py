@@ -8,6 +8,7 @@
     creste-lab labels [DIR]                     label every keyframe (depth, DINOv2 targets, instances, elevation)
     creste-lab evaluate [--out DIR]             closed-loop missions: Table I (areas) and Table III (long mission)
     creste-lab train-encoder --data D --out O   RGB-D encoder, lift-splat, BEV heads (stages 1-2; torchrun-ready)
+    creste-lab export-encoder --export E --out O  an export again with other inference-only settings (semantic lift)
     creste-lab train-reward [--annotations D]   MS-FCN reward by (counterfactual) MaxEnt IRL
     creste-lab counterfactuals [--checkpoint]   Phase II: roll out, select, generate and annotate candidates
     creste-lab active-learning                  Phases I–III end to end
@@ -224,6 +225,7 @@ COMMANDS: dict[str, Command] = {
     "labels": Command("creste_lab.cli", "labels"),
     "evaluate": Command("creste_lab.eval.commands", "evaluate", "out"),
     "train-encoder": Command("creste_lab.encoder.commands", "train_encoder", "out", ("checkpoints/*.json",)),
+    "export-encoder": Command("creste_lab.encoder.commands", "export_encoder_settings", "out"),
     "train-reward": Command("creste_lab.commands.reward", "train_reward", "out", _RESUMABLE_REWARD),
     "counterfactuals": Command("creste_lab.commands.reward", "counterfactuals", "out", ("*/*.json",)),
     "active-learning": Command("creste_lab.commands.reward", "active_learning", "out", _RESUMABLE_ACTIVE),

@@ -22,7 +22,7 @@ from creste_lab.encoder.train import latest_checkpoint, load_checkpoint, train_s
 if TYPE_CHECKING:  # presets.py imports creste_lab.encoder.config
     from creste_lab.presets import PresetConfig
 
-__all__ = ["train_encoder", "load_run", "evaluate_runs", "format_table", "TABLE_METRICS"]
+__all__ = ["train_encoder", "export_encoder_settings", "load_run", "evaluate_runs", "format_table", "TABLE_METRICS"]
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +55,7 @@ def train_encoder(
     dynamic_class_weights: tuple[float, ...] | None = None,
     lift_depth: str = "predicted",
     semantic_in_y_bev: bool = False,
+    semantic_lift: str = "ground",
     max_steps: int | None = None,
     resume: bool = True,
     export: bool = True,
@@ -90,6 +91,8 @@ def train_encoder(
             feature pixel has one, the prediction elsewhere; ``SplatConfig.lift_depth``).
         semantic_in_y_bev: append the semantic head, lifted like ``z_rgbd``, to the exported ``y_bev``
             (``EncoderConfig.semantic_in_y_bev``; training is the same, only the export's output changes).
+        semantic_lift: how those channels reach the grid: ``ground`` (every cell reads the semantic map where its
+            ground is seen) or ``splat`` (as ``z_rgbd``); ``EncoderConfig.semantic_lift``.
         max_steps: stop each stage after this many steps (smoke runs).
         resume: continue from the newest checkpoint in ``out``.
         export: write the inference model and its input contract to ``out/export``.
@@ -117,6 +120,7 @@ def train_encoder(
     cfg = dataclasses.replace(
         cfg,
         semantic_in_y_bev=semantic_in_y_bev,
+        semantic_lift=semantic_lift,
         splat=dataclasses.replace(cfg.splat, mode=splat_mode, lift_depth=lift_depth),
         bev=dataclasses.replace(cfg.bev, dynamic_loss=dynamic_loss),
         loss=dataclasses.replace(cfg.loss, mover_depth=mover_depth_weight),
@@ -151,6 +155,50 @@ def train_encoder(
         if own_group:
             dist.destroy_process_group()
     return out
+
+
+def export_encoder_settings(export: str | Path, out: str | Path, *, semantic_lift: str = "ground") -> Path:
+    """Write an encoder export again with other inference-only settings, its weights byte for byte unchanged.
+
+    The one such setting is how the appended semantic channels reach the grid (``EncoderConfig.semantic_lift``): it
+    has no weights and no training loss, so the same trained network can be exported either way. The result is
+    loaded back before this returns.
+
+    Args:
+        export: an encoder export folder (``contract.json`` + ``model.safetensors``).
+        out: the new export folder (must not be ``export``).
+        semantic_lift: ``splat`` or ``ground``.
+
+    Returns:
+        ``out``.
+
+    Raises:
+        ValueError: ``out`` is ``export``; an unknown setting; an export without semantic channels.
+        FileNotFoundError: ``export`` is not an export folder.
+    """
+    import json
+    import shutil
+
+    from creste_lab.data.atomic import atomic_save_json
+    from creste_lab.encoder.config import SEMANTIC_LIFTS
+    from creste_lab.encoder.export import load_exported
+
+    src, dst = Path(export), Path(out)
+    if src.resolve() == dst.resolve():
+        raise ValueError(f"export_encoder_settings: out {dst} is the export itself; write to a new folder")
+    if semantic_lift not in SEMANTIC_LIFTS:
+        raise ValueError(f"export_encoder_settings: semantic_lift must be one of {SEMANTIC_LIFTS}, got {semantic_lift!r}")
+    model, _ = load_exported(src)  # validates the source
+    if not model.cfg.semantic_in_y_bev:
+        raise ValueError(f"export_encoder_settings: {src} has no semantic channels in y_bev (semantic_in_y_bev is off)")
+    rec = json.loads((src / "contract.json").read_text())
+    rec["encoder_config"]["semantic_lift"] = semantic_lift
+    dst.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(src / "model.safetensors", dst / "model.safetensors")
+    atomic_save_json(dst / "contract.json", rec, indent=1, sort_keys=False)
+    load_exported(dst)
+    log.info("wrote %s: %s with semantic_lift=%s", dst, src, semantic_lift)
+    return dst
 
 
 TABLE_METRICS = ("depth_absrel", "teacher_cosine", "elevation_mae_m", "static_ari", "dynamic_iou", "dynamic_iou_pooled")

@@ -57,6 +57,9 @@ class RgbdConfig:
 LIFT_DEPTHS = ("predicted", "lidar")
 """Valid :attr:`SplatConfig.lift_depth` values."""
 
+SEMANTIC_LIFTS = ("splat", "ground")
+"""Valid :attr:`EncoderConfig.semantic_lift` values."""
+
 
 @dataclass(frozen=True)
 class SplatConfig:
@@ -202,13 +205,21 @@ class EncoderConfig:
     semantic_in_y_bev: bool = False
     """Append the semantic head's teacher-PCA predictions, lifted and splatted as ``z_rgbd`` is (no fusion layer, no
     ``f_bev``), to ``y_bev`` as ``teacher_channels`` more channels (a departure: the reference's ``y_bev`` holds only
-    the static, dynamic and elevation heads). Off by default and in the shipped weights."""
+    the static, dynamic and elevation heads). Off by default."""
+    semantic_lift: str = "ground"
+    """How the appended semantic channels reach the grid: ``"ground"`` (every cell reads the semantic map where its
+    ground point is seen, with a visibility test against the lift's depth;
+    :func:`~creste_lab.encoder.splat.ground_sample`) or ``"splat"`` (lifted at the lift's depth and splatted, as
+    ``z_rgbd`` is; what configs written before this field hold). Used only with :attr:`semantic_in_y_bev`; it has no
+    weights, so an export can be written either way (``creste-lab export-encoder``)."""
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"EncoderConfig.variant must be one of {VARIANTS}, got {self.variant!r}")
         if self.variant == "rgb" and self.splat.lift_depth == "lidar":
             raise ValueError("SplatConfig.lift_depth='lidar' needs the depth input, which the 'rgb' variant does not take")
+        if self.semantic_lift not in SEMANTIC_LIFTS:
+            raise ValueError(f"EncoderConfig.semantic_lift must be one of {SEMANTIC_LIFTS}, got {self.semantic_lift!r}")
         if self.semantic_in_y_bev and self.variant == "frozen_teacher":
             raise ValueError("EncoderConfig.semantic_in_y_bev needs the semantic head, which the frozen_teacher "
                              "variant has not")  # fmt: skip
@@ -226,7 +237,8 @@ class EncoderConfig:
         b["widths"] = tuple(b["widths"])
         return cls(d["preset"], d["variant"], RgbdConfig(**r), SplatConfig(**d["splat"]), BevBackboneConfig(**b),
                    LossWeights(**d["loss"]), TrainConfig(**d["train"]),
-                   semantic_in_y_bev=bool(d.get("semantic_in_y_bev", False)))  # fmt: skip
+                   semantic_in_y_bev=bool(d.get("semantic_in_y_bev", False)),
+                   semantic_lift=str(d.get("semantic_lift", "splat")))  # fmt: skip
 
     def replace(self, **changes) -> EncoderConfig:
         """A copy with top-level fields replaced."""

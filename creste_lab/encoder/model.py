@@ -27,6 +27,7 @@ from creste_lab.encoder.splat import (
     build_depth_lift_plan,
     depth_lift_splat,
     expected_points,
+    ground_sample,
     soft_splat,
 )
 from creste_lab.geometry import BevGrid, pixel_to_lidar_matrix
@@ -81,6 +82,8 @@ class CresteEncoder(nn.Module):
         self.height_mlp = nn.Sequential(nn.Linear(1, 64), nn.ReLU(inplace=True), nn.Linear(64, s.height_embedding), nn.ReLU(inplace=True))
         self.fuse = nn.Sequential(nn.Conv1d(c_img + s.height_embedding, s.channels, 1, bias=False), nn.BatchNorm1d(s.channels), nn.ReLU(inplace=True))
         self.bev_net = BevBackbone(s.channels, cfg.bev)
+        self.ground_z_m = -float(pipeline.rig.lidar_height_m)
+        """The rig's flat ground in the LiDAR frame (``semantic_lift = "ground"``)."""
         self._plans: dict[bytes, DepthLiftPlan] = {}
 
     def lift(self, img_feats: Tensor, depth_m: Tensor, p2p: Tensor) -> tuple[Tensor, Tensor]:
@@ -165,6 +168,8 @@ class CresteEncoder(nn.Module):
         h, w = feats.shape[-2:]
         bev_feats, dens = self._pool(fused, pts, probs, p2p, h, w)
         sem = None
-        if self.cfg.semantic_in_y_bev:
+        if self.cfg.semantic_in_y_bev and self.cfg.semantic_lift == "ground":
+            sem = ground_sample(out.semantic, p2p, self.grid, self.ground_z_m, depth)
+        elif self.cfg.semantic_in_y_bev:
             sem = self._pool(out.semantic.reshape(*out.semantic.shape[:2], h * w), pts, probs, p2p, h, w)[0]
         return EncoderOutput(out, bev_feats, dens, self.bev_net(bev_feats), sem)

@@ -63,6 +63,8 @@ __all__ = [
     "soft_splat",
     "soft_splat_reference",
     "SoftSplatResult",
+    "ground_sample",
+    "ground_sample_reference",
 ]
 
 log = logging.getLogger(__name__)
@@ -611,3 +613,101 @@ def soft_splat_reference(points: Tensor, feats: Tensor, grid: BevGrid, z_range_m
         feat_maps.append(f / d.clamp(min=1.0))
         dens.append(d)
     return SoftSplatResult(torch.stack(feat_maps), torch.stack(dens).unsqueeze(1))
+
+
+# --------------------------------------------------------------------------------------------
+# Backward ground sampling (every cell looks up its own ground point in the image)
+# --------------------------------------------------------------------------------------------
+
+
+def _ground_uvd(p2p: Tensor, grid: BevGrid, ground_z_m: Tensor) -> Tensor:
+    """(B, rows, cols, 3) feature-pixel ``u``, ``v`` (pixel centres at ``j + 0.5``) and camera depth of every
+    cell's ground point ``(x, y, ground_z)``: the inverse of the lift's ``p2p``."""
+    B = p2p.shape[0]
+    xy = torch.as_tensor(grid.cell_centres(), dtype=p2p.dtype, device=p2p.device).expand(B, -1, -1, -1)
+    pts = torch.cat([xy, ground_z_m.to(p2p.dtype).unsqueeze(-1), torch.ones_like(xy[..., :1])], -1)
+    hom = torch.einsum("bij,brcj->brci", torch.linalg.inv(p2p.detach()), pts)
+    d = hom[..., 2]
+    safe = torch.where(d > 1e-6, d, torch.ones_like(d))
+    return torch.stack([hom[..., 0] / safe, hom[..., 1] / safe, d], -1)
+
+
+def ground_sample(feats: Tensor, p2p: Tensor, grid: BevGrid, ground_z_m: Tensor | float,
+                  lift_depth_m: Tensor | None = None, occlusion_ratio: float = 0.7) -> Tensor:  # fmt: skip
+    """Each BEV cell takes the feature of the image point where its ground is seen (bilinear), the inverse of a lift.
+
+    A splat places every feature pixel at one depth, so at range, where one feature row spans metres of ground,
+    most cells receive nothing and the ones that do receive a feature placed by a depth error. Sampling goes the
+    other way, as camera-only BEV methods that project 3D points into the image do: the cell's ground point
+    ``(x, y, ground_z)`` is projected by the inverse of ``p2p`` and the feature map is read there. A cell is 0 when
+    its ground point is behind the camera or outside the image, and — with ``lift_depth_m`` — when it is hidden:
+    the depth seen at that pixel is shorter than ``occlusion_ratio`` × the cell's own depth (something stands in
+    front of it).
+
+    Args:
+        feats: (B, C, h, w) a feature-pixel map (the semantic head's output).
+        p2p: (B, 4, 4) feature pixel ``[u·d, v·d, d, 1]`` → LiDAR xyz (the lift's matrix).
+        grid: the BEV grid (LiDAR frame).
+        ground_z_m: the ground's z in the LiDAR frame: a float (a flat ground, ``-lidar_height_m``) or (B, rows, cols).
+        lift_depth_m: (B, h, w) the depth the lift uses (LiDAR return or prediction), for the visibility test;
+            None skips it.
+        occlusion_ratio: a cell is hidden when the seen depth is below this fraction of its own depth.
+
+    Returns:
+        (B, C, rows, cols), 0 where a cell's ground is not seen.
+
+    Raises:
+        ValueError: on mismatched shapes.
+    """
+    if feats.ndim != 4 or p2p.shape != (feats.shape[0], 4, 4):
+        raise ValueError(f"ground_sample: need feats (B, C, h, w) and p2p (B, 4, 4), got {tuple(feats.shape)}, {tuple(p2p.shape)}")
+    B, C, h, w = feats.shape
+    if not isinstance(ground_z_m, Tensor):
+        ground_z_m = torch.full((B, grid.rows, grid.cols), float(ground_z_m), dtype=p2p.dtype, device=p2p.device)
+    if ground_z_m.shape != (B, grid.rows, grid.cols):
+        raise ValueError(f"ground_sample: ground_z_m must be a float or (B, {grid.rows}, {grid.cols}), got {tuple(ground_z_m.shape)}")
+    if lift_depth_m is not None and lift_depth_m.shape != (B, h, w):
+        raise ValueError(f"ground_sample: lift_depth_m must be (B, {h}, {w}), got {tuple(lift_depth_m.shape)}")
+    dt = torch.float64 if feats.dtype == torch.float64 else torch.float32  # half types sample in float32
+    uvd = _ground_uvd(p2p.double(), grid, ground_z_m.double())
+    u, v, d = uvd.unbind(-1)
+    seen = (d > 1e-6) & (u >= 0) & (u <= w) & (v >= 0) & (v <= h)
+    coords = torch.stack([u / w * 2 - 1, v / h * 2 - 1], -1)  # align_corners=False: pixel j spans [j, j+1)
+    coords = torch.where(seen.unsqueeze(-1), coords, torch.full_like(coords, -2.0)).to(dt)
+    out = torch.nn.functional.grid_sample(feats.to(dt), coords, mode="bilinear", padding_mode="border", align_corners=False)
+    if lift_depth_m is not None:
+        seen_d = torch.nn.functional.grid_sample(lift_depth_m.to(dt).unsqueeze(1), coords, mode="nearest",
+                                                 padding_mode="border", align_corners=False)[:, 0]  # fmt: skip
+        seen = seen & (seen_d >= occlusion_ratio * d)
+    return torch.where(seen.unsqueeze(1), out, torch.zeros_like(out)).to(feats.dtype)
+
+
+def ground_sample_reference(feats: Tensor, p2p: Tensor, grid: BevGrid, ground_z_m: float,
+                            lift_depth_m: Tensor | None = None, occlusion_ratio: float = 0.7) -> Tensor:  # fmt: skip
+    """Slow reference of :func:`ground_sample` (flat ground): a Python loop over cells, hand-written bilinear weights
+    on pixel centres with the border's clamp, the nearest pixel for the visibility test."""
+    B, C, h, w = feats.shape
+    out = torch.zeros(B, C, grid.rows, grid.cols, dtype=torch.float64)
+    centres = grid.cell_centres()
+    for b in range(B):
+        inv = np.linalg.inv(p2p[b].detach().double().numpy())
+        for r in range(grid.rows):
+            for c in range(grid.cols):
+                ud, vd, d, _ = inv @ np.array([*centres[r, c], ground_z_m, 1.0])
+                if d <= 1e-6:
+                    continue
+                u, v = ud / d, vd / d
+                if not (0 <= u <= w and 0 <= v <= h):
+                    continue
+                if lift_depth_m is not None:
+                    seen_d = float(lift_depth_m[b, min(int(v), h - 1), min(int(u), w - 1)])
+                    if seen_d < occlusion_ratio * d:
+                        continue
+                x, y = min(max(u - 0.5, 0.0), w - 1.0), min(max(v - 0.5, 0.0), h - 1.0)  # in pixel-centre units
+                x0, y0 = int(math.floor(x)), int(math.floor(y))
+                x1, y1 = min(x0 + 1, w - 1), min(y0 + 1, h - 1)
+                fx, fy = x - x0, y - y0
+                f = feats[b].double()
+                out[b, :, r, c] = ((1 - fx) * (1 - fy) * f[:, y0, x0] + fx * (1 - fy) * f[:, y0, x1]
+                                   + (1 - fx) * fy * f[:, y1, x0] + fx * fy * f[:, y1, x1])  # fmt: skip
+    return out.to(feats.dtype)

@@ -16,7 +16,7 @@ def test_train_encoder_records_lift_and_semantic_channels_in_the_export(tmp_path
     run = train_encoder(sample_root(), tmp_path / "run", preset="lab", stage1_epochs=1, stage2_epochs=1, max_steps=1,
                         lift_depth="lidar", semantic_in_y_bev=True, progress=False)  # fmt: skip
     model = load_run(run)
-    assert model.cfg.splat.lift_depth == "lidar" and model.cfg.semantic_in_y_bev
+    assert model.cfg.splat.lift_depth == "lidar" and model.cfg.semantic_in_y_bev and model.cfg.semantic_lift == "ground"
     rec = json.loads((run / "export" / "contract.json").read_text())
     names = rec["contract"]["outputs"]["y_bev"]
     assert names.count("semantic") == model.cfg.rgbd.teacher_channels and rec["dropped"] == []

@@ -187,7 +187,7 @@ class TestTargetsAndExport:
 
     def test_semantic_in_y_bev_appends_the_lifted_head_and_survives_export(self, tmp_path):
         torch.manual_seed(0)
-        cfg = dataclasses.replace(tiny_encoder_config(), semantic_in_y_bev=True)
+        cfg = dataclasses.replace(tiny_encoder_config(), semantic_in_y_bev=True, semantic_lift="splat")
         assert EncoderConfig.from_dict(cfg.to_dict()) == cfg
         assert EncoderConfig.from_dict({k: v for k, v in cfg.to_dict().items() if k != "semantic_in_y_bev"}) == \
             dataclasses.replace(cfg, semantic_in_y_bev=False)  # configs written before the field read as before
