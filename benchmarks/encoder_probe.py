@@ -10,7 +10,9 @@ from) and a probe that sees only where a cell is (``position only``).
         --heldout kaisaniemi=runs/probe/heldout_kaisaniemi:0 siltasaari=runs/probe/heldout_siltasaari:0 \\
         --out probe.json
 
-Cells are cached per (encoder, sequence) under ``--cache`` so a second run only fits the probes.
+Every table is printed twice: on all FOV cells, and on the cells where a LiDAR return the camera sees lands (where
+a LiDAR-lifted map such as ``--teacher``'s has a value). Cells are cached per (encoder, sequence) under ``--cache``
+so a second run only fits the probes.
 """
 
 from __future__ import annotations
@@ -114,6 +116,21 @@ def _teacher_cells(a, held: dict, cache: Path) -> tuple[list[ProbeCells], dict[s
     return [cells(p) for p in a.train], {k: cells(p) for k, p in held.items()}
 
 
+def _return_cells(a, held: dict, cache: Path) -> tuple[list[ProbeCells], dict[str, ProbeCells]]:
+    """Cells of :func:`~creste_lab.eval.probe.sequence_return_cells` (1 where a seen LiDAR return lands)."""
+    from creste_lab.config import get_preset
+    from creste_lab.eval.probe import sequence_return_cells
+    from creste_lab.reward.config import reward_grid
+
+    spec = reward_grid(get_preset(a.preset).bev)
+
+    def cells(pair):
+        return _cached(cache, f"returns|{Path(pair[0]).resolve()}|{pair[1]}|{a.every}",
+                       lambda: sequence_return_cells(pair[0], pair[1], spec, every=a.every, progress=True))  # fmt: skip
+
+    return [cells(p) for p in a.train], {k: cells(p) for k, p in held.items()}
+
+
 def _teacher_and_basis(a):
     """The teacher and a PCA basis of its tokens on every 10th frame of the first training sequence."""
     from creste_lab.data.coda import CodaDataset
@@ -209,10 +226,9 @@ def main() -> None:
     if a.teacher:
         sets["teacher (LiDAR lift)"] = _teacher_cells(a, held, cache)
     views = {"all FOV cells": None}
-    if a.teacher:  # the cells with a LiDAR return (where the lifted teacher has a feature), for every model alike
-        tr, te = sets["teacher (LiDAR lift)"]
-        views["cells with a LiDAR return"] = ([np.abs(c.features).sum(1) > 0 for c in tr],
-                                              {k: np.abs(c.features).sum(1) > 0 for k, c in te.items()})  # fmt: skip
+    # the cells with a LiDAR return the camera sees (where a LiDAR-lifted map has a value), for every model alike
+    tr, te = _return_cells(a, held, cache)
+    views["cells with a LiDAR return"] = ([c.features[:, 0] > 0 for c in tr], {k: c.features[:, 0] > 0 for k, c in te.items()})
     for view, masks in views.items():
         results["models"][view] = {}
         for name, (tr, te) in sets.items():

@@ -29,7 +29,8 @@ from creste_lab.reward.evaluate import CLASS_GROUPS, class_group_index, pairwise
 
 __all__ = ["PROBE_TASKS", "ProbeCells", "LinearProbe", "fit_linear_probe", "probe_cells", "range_features",
            "probe_report", "pooled", "subset", "teacher_bev",
-           "sequence_probe_cells", "sequence_teacher_cells", "student_semantic_bev", "lidar_lift"]  # fmt: skip
+           "sequence_probe_cells", "sequence_teacher_cells", "sequence_return_cells", "student_semantic_bev",
+           "lidar_lift"]  # fmt: skip
 
 log = logging.getLogger(__name__)
 
@@ -341,6 +342,17 @@ def sequence_teacher_cells(teacher, root, sequence: str, spec, basis: np.ndarray
     """:func:`sequence_probe_cells` for :func:`teacher_bev` maps on the reward grid ``spec``."""
     return _sequence_cells(root, sequence, spec, lambda f: teacher_bev(f, teacher, spec.grid, basis, scale=scale),
                            every=every, desc="teacher cells", progress=progress)  # fmt: skip
+
+
+def sequence_return_cells(root, sequence: str, spec, *, every: int = 2, progress: bool = False) -> ProbeCells:
+    """:func:`sequence_probe_cells`'s cells with one feature: 1 where a LiDAR return that the camera sees lands in
+    the cell, else 0 (the probe's "cells with a LiDAR return" view, the cells where a LiDAR-lifted map has a value)."""
+
+    def maps(frame) -> np.ndarray:
+        cal = frame.calib
+        return lidar_lift(frame, np.ones((cal.height_px, cal.width_px, 1), np.float32), spec.grid)
+
+    return _sequence_cells(root, sequence, spec, maps, every=every, desc="return cells", progress=progress)
 
 
 def student_semantic_bev(model, rgb: Tensor, depth_m: Tensor, p2p: Tensor) -> Tensor:

@@ -155,3 +155,31 @@ def test_student_semantic_bev_lifts_the_semantic_head():
     lo, hi = sem.amin(dim=(0, 2, 3)).clamp(max=0), sem.amax(dim=(0, 2, 3)).clamp(min=0)
     v = m[0][:, filled]
     assert torch.all(v >= lo[:, None] - 1e-5) and torch.all(v <= hi[:, None] + 1e-5)
+
+
+
+class _PositiveTeacher(_ConstTeacher):
+    """Patch features 1 + row, never 0, so a LiDAR-lifted map is non-zero exactly where a return lands."""
+
+    def features(self, image_rgb, input_hw=None, stride=14):
+        from creste_lab.labels.teacher import TeacherFeatures
+
+        f = super().features(image_rgb, input_hw, stride)
+        return TeacherFeatures(1.0 + f.features[..., :1], f.input_hw)
+
+
+def test_return_cells_mark_exactly_the_cells_a_lidar_lifted_map_fills():
+    from creste_lab.config import get_preset
+    from creste_lab.data.coda import CodaDataset
+    from creste_lab.data.samples import SAMPLE_SEQUENCE, sample_root
+    from creste_lab.eval.probe import sequence_return_cells
+    from creste_lab.reward.config import reward_grid
+
+    spec = reward_grid(get_preset("lab").bev)
+    cells = sequence_return_cells(sample_root(), SAMPLE_SEQUENCE, spec, every=40)
+    fov = spec.fov_mask()
+    frames = [CodaDataset(sample_root()).frame(SAMPLE_SEQUENCE, k) for k in (0, 40)]
+    filled = np.concatenate([(teacher_bev(f, _PositiveTeacher(), spec.grid)[0] > 0)[fov] for f in frames])
+    assert cells.features.shape == (2 * int(fov.sum()), 1)
+    np.testing.assert_array_equal(cells.features[:, 0] > 0, filled)
+    assert 0.02 < filled.mean() < 0.5  # a 32-beam LiDAR sees a minority of the FOV cells
