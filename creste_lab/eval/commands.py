@@ -44,6 +44,7 @@ a panel per method, first seed), ``replays/{scope}/{method}_{mission}_s{seed}.{n
 from __future__ import annotations
 
 import csv
+import dataclasses
 import importlib
 import io
 import logging
@@ -546,6 +547,7 @@ def evaluate(
     runtime_memory_blend: float | None = 0.5,
     runtime_period_ticks: int = 5,
     runtime_memory_near_weight: float = 0.25,
+    runtime_precision: str = "fp32",
     figures: bool = True,
     replays: bool = True,
 ) -> EvaluationResult:
@@ -593,6 +595,9 @@ def evaluate(
         runtime_period_ticks: ``creste_sensors`` perceives every this many control ticks (5 at 10 Hz = 2 Hz).
         runtime_memory_near_weight: the memory's weight of readings of ground closer than the LiDAR reaches
             (``RuntimeConfig.memory_near_weight``).
+        runtime_precision: ``creste_sensors``'s inference precision (``RuntimeConfig.precision``). The benchmark
+            pins ``fp32`` so that two runs compare the same numerics; ``auto`` (the deployed default) times fp32
+            and bf16 in each worker and keeps the faster, so under load the choice can differ between runs.
         figures: Write a map figure per mission.
         replays: Write a replay record per run.
 
@@ -611,11 +616,15 @@ def evaluate(
             raise ValueError(
                 "evaluate: creste_sensors with a preset other than 'lab' needs runtime_encoder and runtime_reward"
             )
+        from creste_lab.runtime.precision import PRECISIONS
         from creste_lab.runtime.weights import lab_weights
 
+        if runtime_precision not in PRECISIONS:
+            raise ValueError(f"runtime_precision must be one of {list(PRECISIONS)}, got {runtime_precision!r}")
         chain = SensorChain(Path(runtime_encoder or lab_weights("encoder")),
                             Path(runtime_reward or lab_weights("reward")), memory_blend=runtime_memory_blend,
-                            period_ticks=runtime_period_ticks, memory_near_weight=runtime_memory_near_weight)  # fmt: skip
+                            period_ticks=runtime_period_ticks, memory_near_weight=runtime_memory_near_weight,
+                            precision=runtime_precision)  # fmt: skip
         models["creste_sensors"] = chain
         log.info("evaluate: encoder in the loop: %s, %s", chain.encoder_dir, chain.reward_dir)
     if shipped_rewards and tree.name == "lab" and reward_loader == "creste_lab.eval.learned:load_reward_model":
@@ -1030,6 +1039,8 @@ def _write_summary(
         "preemptive_operator": setup.mission.operator.preemptive,
         "rotate_exit_deg": setup.mission.navigator.rotate_exit_deg,
         "sensor_geometry": {k: getattr(setup.sensor, k) for k in setup.sensor.__dataclass_fields__},
+        "sensor_chain": {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(chain).items()}
+        if isinstance(chain := plan.models.get("creste_sensors"), SensorChain) else None,
         "run_wall_s_by_scope": driven.run_wall, "run_cpu_s_by_scope": run_cpu, "run_cpu_s": sum(run_cpu.values()),
         "runs_wall_s": driven.runs_wall_s, "wall_s": wall,
         "nir_ratio_to_geometric": {sp: {m: list(v) for m, v in d.items()} for sp, d in ratios.items()},

@@ -155,6 +155,8 @@ def test_exceptions(tmp_path):
         evaluate(
             tmp_path, areas=("kamppi",), reward_checkpoint=tmp_path / "x.ckpt", reward_loader="no_such_module:load"
         )
+    with pytest.raises(ValueError, match="runtime_precision"):
+        evaluate(tmp_path, areas=("kamppi",), methods=("creste_sensors",), runtime_precision="fp64")
 
 
 @pytest.fixture(scope="module")
