@@ -125,7 +125,7 @@ def _return_cells(a, held: dict, cache: Path) -> tuple[list[ProbeCells], dict[st
     spec = reward_grid(get_preset(a.preset).bev)
 
     def cells(pair):
-        return _cached(cache, f"returns|{Path(pair[0]).resolve()}|{pair[1]}|{a.every}",
+        return _cached(cache, f"returns|{a.preset}|{Path(pair[0]).resolve()}|{pair[1]}|{a.every}",
                        lambda: sequence_return_cells(pair[0], pair[1], spec, every=a.every, progress=True))  # fmt: skip
 
     return [cells(p) for p in a.train], {k: cells(p) for k, p in held.items()}
@@ -228,7 +228,8 @@ def main() -> None:
     views = {"all FOV cells": None}
     # the cells with a LiDAR return the camera sees (where a LiDAR-lifted map has a value), for every model alike
     tr, te = _return_cells(a, held, cache)
-    views["cells with a LiDAR return"] = ([c.features[:, 0] > 0 for c in tr], {k: c.features[:, 0] > 0 for k, c in te.items()})
+    views["cells with a LiDAR return"] = ([c.features[:, 0] > 0 for c in tr],
+                                          {k: c.features[:, 0] > 0 for k, c in te.items()})  # fmt: skip
     for view, masks in views.items():
         results["models"][view] = {}
         for name, (tr, te) in sets.items():

@@ -89,8 +89,8 @@ def train_encoder(
             ``dynamic_weighting``).
         lift_depth: ``predicted`` (the depth head's, the paper) or ``lidar`` (the LiDAR return where a
             feature pixel has one, the prediction elsewhere; ``SplatConfig.lift_depth``).
-        semantic_in_y_bev: append the semantic head, lifted like ``z_rgbd``, to the exported ``y_bev``
-            (``EncoderConfig.semantic_in_y_bev``; training is the same, only the export's output changes).
+        semantic_in_y_bev: append the semantic head (brought to the grid as ``semantic_lift`` says) to the exported
+            ``y_bev`` (``EncoderConfig.semantic_in_y_bev``; training is the same, only the export's output changes).
         semantic_lift: how those channels reach the grid: ``ground`` (every cell reads the semantic map where its
             ground is seen) or ``splat`` (as ``z_rgbd``); ``EncoderConfig.semantic_lift``.
         max_steps: stop each stage after this many steps (smoke runs).

@@ -203,8 +203,8 @@ class EncoderConfig:
     loss: LossWeights = field(default_factory=LossWeights)
     train: TrainConfig = field(default_factory=TrainConfig)
     semantic_in_y_bev: bool = False
-    """Append the semantic head's teacher-PCA predictions, lifted and splatted as ``z_rgbd`` is (no fusion layer, no
-    ``f_bev``), to ``y_bev`` as ``teacher_channels`` more channels (a departure: the reference's ``y_bev`` holds only
+    """Append the semantic head's teacher-PCA predictions, brought to the grid as :attr:`semantic_lift` says (no fusion
+    layer, no ``f_bev``), to ``y_bev`` as ``teacher_channels`` more channels (a departure: the reference's ``y_bev`` holds only
     the static, dynamic and elevation heads). Off by default."""
     semantic_lift: str = "ground"
     """How the appended semantic channels reach the grid: ``"ground"`` (every cell reads the semantic map where its

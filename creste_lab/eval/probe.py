@@ -349,8 +349,7 @@ def sequence_return_cells(root, sequence: str, spec, *, every: int = 2, progress
     the cell, else 0 (the probe's "cells with a LiDAR return" view, the cells where a LiDAR-lifted map has a value)."""
 
     def maps(frame) -> np.ndarray:
-        cal = frame.calib
-        return lidar_lift(frame, np.ones((cal.height_px, cal.width_px, 1), np.float32), spec.grid)
+        return lidar_lift(frame, np.ones((1, 1, 1), np.float32), spec.grid)  # one patch covering the whole image
 
     return _sequence_cells(root, sequence, spec, maps, every=every, desc="return cells", progress=progress)
 
@@ -361,7 +360,7 @@ def student_semantic_bev(model, rgb: Tensor, depth_m: Tensor, p2p: Tensor) -> Te
     The semantic head predicts the teacher's PCA features per feature pixel (the distillation target); here
     they are lifted and splatted as ``z_rgbd`` is, without the fusion layer or ``f_bev``
     (:meth:`~creste_lab.encoder.model.CresteEncoder.splat_raw`, what ``EncoderConfig.semantic_in_y_bev`` appends to
-    ``y_bev``), to show what of the foundation prior the student holds before the BEV decoders.
+    ``y_bev`` with ``semantic_lift="splat"``), to show what of the foundation prior the student holds before the BEV decoders.
 
     Args:
         model: a :class:`~creste_lab.encoder.model.CresteEncoder` with its semantic head (a training run, not an

@@ -157,7 +157,6 @@ def test_student_semantic_bev_lifts_the_semantic_head():
     assert torch.all(v >= lo[:, None] - 1e-5) and torch.all(v <= hi[:, None] + 1e-5)
 
 
-
 class _PositiveTeacher(_ConstTeacher):
     """Patch features 1 + row, never 0, so a LiDAR-lifted map is non-zero exactly where a return lands."""
 
