@@ -149,8 +149,9 @@ def _lab() -> PresetConfig:
     otherwise order. With the same Phase I and labels, held-out within-frame ranking 0.920 against 0.891 over five
     seeds, and in closed loop 117 held-out interventions against Phase I's 149 (0.80×) and 30 against 50 in
     distribution (0.60×) (``docs/reward.md`` §3.2); measured on ground-truth class inputs only, so a reward on the
-    encoder's features keeps Phase I's weight (``RewardConfig.for_encoder_inputs``). The ``paper`` preset keeps
-    α = 0.5, no ranking term, the paper's penalty weight in both phases and the cost-only operator.
+    encoder's features keeps Phase I's weight, and ranks by mean reward per cell (§3.3;
+    ``RewardConfig.for_encoder_inputs``). The ``paper`` preset keeps α = 0.5, no ranking term, the paper's penalty
+    weight in both phases and the cost-only operator.
     """
     labels = LabelConfig(depth=DepthConfig(accumulate_scans=10), pca_components=64, static_horizon=8, elevation_horizon=4)
     rgbd = _encoder_for(labels, feature_channels=64, decoder_channels=96, depth_hidden=64, semantic_hidden=64)

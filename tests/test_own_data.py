@@ -152,8 +152,11 @@ def test_train_label_retrain_and_run_without_ground_truth(recorded, tmp_path):
     assert rec["extra"]["annotator"] == "the annotation store (a person)"
     # on the encoder's y_bev Phase III keeps Phase I's gradient-penalty weight (the preset's 0.01 was measured on
     # ground-truth classes; with it these four detours moved the reward by 0.06 on average, below the 0.1 asked below)
+    # and ranks by mean reward per cell (with returns per expert cell a longer detour can be ordered below the expert
+    # by lowering the whole map: on two of eight seed × encoder runs the detours then moved the wrong way)
     stored = rec["config"]
     assert stored["active"]["phase3_grad_penalty_weight"] is None and stored["irl"]["grad_penalty_weight"] == 1.0
+    assert stored["irl"]["cf_rank_per_cell"] is True
     assert len(rep2["to_label"]) < len(rep1["to_label"])  # the labelled windows are no longer asked about
     phase1 = load_checkpoint(tmp_path / "second" / "reward_nocf")
     torch.testing.assert_close(phase1.state_dict(), load_checkpoint(tmp_path / "first" / "reward_nocf").state_dict())

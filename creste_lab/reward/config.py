@@ -455,11 +455,24 @@ class RewardConfig:
         return cls(**kwargs)
 
     def for_encoder_inputs(self) -> RewardConfig:
-        """The same config for a reward that reads the encoder's ``y_bev`` (or any input but the ground-truth
-        classes): Phase III keeps Phase I's gradient-penalty weight. ``active.phase3_grad_penalty_weight`` was chosen
-        on ground-truth one-hot classes; on the encoder's continuous features it is unmeasured, and there a person's
-        drawn detours moved the reward less with the lab preset's 0.01 (``tests/test_own_data.py``)."""
-        return dataclasses.replace(self, active=dataclasses.replace(self.active, phase3_grad_penalty_weight=None))
+        """The same config for a reward on the encoder's ``y_bev`` (or any input but the ground-truth classes).
+
+        Two Phase III settings change:
+
+        - Phase I's gradient-penalty weight is kept. ``active.phase3_grad_penalty_weight`` was chosen on
+          ground-truth one-hot classes; on the encoder's continuous features it is unmeasured, and there a person's
+          drawn detours moved the reward less with the lab preset's 0.01 (``tests/test_own_data.py``).
+        - The ranking term compares mean rewards per cell (``irl.cf_rank_per_cell``). Returns per expert cell let a
+          longer rejected candidate be ordered below the expert by lowering the whole map, which leaves the cells it
+          crosses as they were. On a person's four drawn detours of the bundled sequence, over four training seeds
+          and two encoders, the labels then moved the detour's standardised reward against the expert's by
+          −0.31 to +3.19 (two seeds of eight the wrong way). Per cell the move is +0.12 to +4.13, mean 2.29
+          against 1.12 (``docs/reward.md`` §3.3)."""
+        return dataclasses.replace(
+            self,
+            irl=dataclasses.replace(self.irl, cf_rank_per_cell=True),
+            active=dataclasses.replace(self.active, phase3_grad_penalty_weight=None),
+        )
 
     def quick(self) -> RewardConfig:
         """The same config with the quick settings used under ``CRESTE_LAB_FAST=1`` (tests, notebooks)."""

@@ -44,6 +44,7 @@ from creste_lab.runtime.pipeline import CrestePipeline, RuntimeConfig
 if TYPE_CHECKING:  # for annotations only; the functions import them where they use them
     from creste_lab.data.groundtruth import WorldCrop
     from creste_lab.presets import PresetConfig
+    from creste_lab.reward.config import RewardConfig
     from creste_lab.reward.demos import DemoSet
 
 __all__ = ["WEIGHTS_ROOT", "lab_weights", "lab_weight_hashes", "update_lab_hashes", "pack_export", "encoder_window_features",
@@ -159,7 +160,7 @@ def train_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str 
                          preset: str | PresetConfig = "lab", every: int = 2, seed: int = 0, quick: bool | None = None,
                          rounds: int | None = None,
                          heldout: Sequence[tuple[str | Path, str]] = (), annotations: str | Path | None = None,
-                         progress: bool = True) -> dict:  # fmt: skip
+                         config: RewardConfig | None = None, progress: bool = True) -> dict:  # fmt: skip
     """Train the runtime's reward on the encoder's output: Phase I (→ ``reward_nocf/``) and Phases II–III (→ ``reward/``).
 
     The expert of every window is the recorded drive (the sequence's poses), its input the encoder's ``y_bev`` of the
@@ -172,9 +173,10 @@ def train_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str 
       ``to_label`` for the next labelling session. Windows start at every ``every``-th frame and at every frame the
       store annotates, so each label is used.
 
-    Phase III trains with Phase I's gradient-penalty weight here (:meth:`RewardConfig.for_encoder_inputs
-    <creste_lab.reward.config.RewardConfig.for_encoder_inputs>`): the preset's own Phase III weight was measured on
-    ground-truth class inputs only.
+    Phase III trains with Phase I's gradient-penalty weight here and ranks by mean reward per cell
+    (:meth:`RewardConfig.for_encoder_inputs <creste_lab.reward.config.RewardConfig.for_encoder_inputs>`): the
+    preset's own Phase III weight was measured on ground-truth class inputs only, and returns per expert cell let a
+    longer drawn detour be ranked below the expert by lowering the whole map.
 
     Args:
         encoder_dir: an encoder export (the one the runtime will run).
@@ -189,6 +191,8 @@ def train_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str 
         rounds: Phase II–III rounds (default: the preset's).
         heldout: ``(root, sequence)`` generated pairs scored after training (expert match, ranking accuracy, regret).
         annotations: an annotation store to read first (a person's labels; default: ``out_dir/annotations`` only).
+        config: a :class:`~creste_lab.reward.config.RewardConfig` used as it is (``rounds`` still applies); default:
+            the preset's (``quick`` per ``quick``), :meth:`~creste_lab.reward.config.RewardConfig.for_encoder_inputs`.
         progress: tqdm bars.
 
     Returns:
@@ -205,7 +209,7 @@ def train_runtime_reward(encoder_dir: str | Path, sequences: Sequence[tuple[str 
     out = Path(out_dir)
     # Perception only, in fp32 on every machine: the reward's training features do not depend on the CPU.
     pipe = CrestePipeline.from_exports(encoder_dir, None, RuntimeConfig(precision="fp32"))
-    cfg = get_reward_preset(tree, quick=quick).for_encoder_inputs()
+    cfg = get_reward_preset(tree, quick=quick).for_encoder_inputs() if config is None else config
     if rounds is not None:
         cfg = dataclasses.replace(cfg, active=dataclasses.replace(cfg.active, rounds=rounds))
     store = AnnotationStore(out / "annotations")

@@ -74,7 +74,8 @@ def make_retrain(root: str | Path, sequence: str, *, preset: str | PresetConfig 
         features: ``window → (C, H, W)`` reward input of a training window (default: the ground-truth
             structured BEV of the world crop), e.g. the encoder's ``y_bev`` cut to the reward grid. With other
             inputs than the ground truth, the retrain uses ``RewardConfig.for_encoder_inputs()`` (Phase III keeps
-            Phase I's gradient-penalty weight), as ``runtime.weights.train_runtime_reward`` does.
+            Phase I's gradient-penalty weight and ranks by mean reward per cell), as
+            ``runtime.weights.train_runtime_reward`` does.
         frame_features: ``frame → (C, H, W)`` the same input for any frame, for the returned layer; needed with ``features``.
         init: ``() → reward network`` to continue training (e.g. the shipped reward); default: a fresh MS-FCN.
 

@@ -222,6 +222,22 @@ class TestRankingLoss:
         assert float(g[0]) == pytest.approx(-2 * float(g[2]), rel=1e-6)
         assert float(g[1]) == pytest.approx(float(g[0]) + float(g[2]), rel=1e-6)
 
+    def test_a_uniform_offset_decides_a_longer_candidate_only_per_expert_cell(self) -> None:
+        """Returns per expert cell can be ordered by lowering the whole map (a longer candidate then loses by its
+        length); means per cell cannot, so their gradient has no uniform component."""
+        e = torch.tensor([[[1.0, 1.0, 0.0, 0.0, 0.0]]])
+        s = torch.tensor([[[[0.0, 1.0, 1.0, 1.0, 1.0]]]])  # 4 cells against the expert's 2
+        w = torch.ones(1, 1)
+        r = torch.tensor([[[0.2, 0.5, 0.1, 0.1, 0.1]]])
+        for per_cell, moves in ((False, True), (True, False)):
+            losses = [float(counterfactual_ranking_loss(r + c, e, s, w, temperature=0.5, per_cell=per_cell)) for c in (0.0, -1.0)]
+            # per expert cell: R_S − R_E shifts by c · (4 − 2) / 2 = c, so the loss falls with c = −1
+            assert (losses[1] < losses[0] - 0.1) if moves else losses[1] == pytest.approx(losses[0], abs=1e-7)
+            x = r.clone().requires_grad_(True)
+            counterfactual_ranking_loss(x, e, s, w, temperature=0.5, per_cell=per_cell).backward()
+            total = float(x.grad.sum())  # the loss's derivative along a uniform offset
+            assert (total > 0.1) if moves else total == pytest.approx(0.0, abs=1e-7)
+
     def test_exceptions(self) -> None:
         e, s, w = _line()
         r = torch.zeros(1, 1, 4)

@@ -261,7 +261,9 @@ class TestActive:
         # every other field is cfg.irl's: only alpha, epochs and the penalty weight differ
         assert dataclasses.replace(p3, grad_penalty_weight=1.0, alpha=lab.irl.alpha, epochs=lab.irl.epochs) == lab.irl
         assert phase3_irl(paper).grad_penalty_weight == paper.irl.grad_penalty_weight == 1.0  # None: Phase I's weight
-        assert phase3_irl(lab.for_encoder_inputs()).grad_penalty_weight == 1.0  # on y_bev: Phase I's weight
+        enc = phase3_irl(lab.for_encoder_inputs())
+        assert enc.grad_penalty_weight == 1.0 and enc.cf_rank_per_cell  # on y_bev: Phase I's weight, means per cell
+        assert not lab.irl.cf_rank_per_cell and lab.for_encoder_inputs().msfcn == lab.msfcn
         with pytest.raises(ValueError, match="phase3_grad_penalty_weight"):
             dataclasses.replace(lab.active, phase3_grad_penalty_weight=-0.1)
 
