@@ -11,7 +11,9 @@ from) and a probe that sees only where a cell is (``position only``).
         --out probe.json
 
 Every table is printed twice: on all FOV cells, and on the cells where a LiDAR return the camera sees lands (where
-a LiDAR-lifted map such as ``--teacher``'s has a value). Cells are cached per (encoder, sequence) under ``--cache``
+a LiDAR-lifted map such as ``--teacher``'s has a value). ``--teacher-ground`` reads the teacher's patches at every
+cell's ground point instead (:func:`~creste_lab.eval.probe.ground_lift`): the most a student that samples its semantic
+map there can read from this teacher, on all FOV cells. Cells are cached per (encoder, sequence) under ``--cache``
 so a second run only fits the probes.
 """
 
@@ -92,8 +94,9 @@ def _encoder_cells(enc: Path, a, held: dict, cache: Path) -> tuple[list[ProbeCel
     return [cells(p) for p in a.train], {k: cells(p) for k, p in held.items()}
 
 
-def _teacher_cells(a, held: dict, cache: Path) -> tuple[list[ProbeCells], dict[str, ProbeCells]]:
-    """Cells of :func:`~creste_lab.eval.probe.teacher_bev` maps (PCA basis fitted on the first training sequence)."""
+def _teacher_cells(a, held: dict, cache: Path, lift: str = "lidar") -> tuple[list[ProbeCells], dict[str, ProbeCells]]:
+    """Cells of :func:`~creste_lab.eval.probe.teacher_bev` maps (PCA basis fitted on the first training sequence),
+    lifted by the LiDAR or read at every cell's ground point (``lift="ground"``)."""
     from creste_lab.config import get_preset
     from creste_lab.eval.probe import sequence_teacher_cells
     from creste_lab.reward.config import reward_grid
@@ -102,15 +105,17 @@ def _teacher_cells(a, held: dict, cache: Path) -> tuple[list[ProbeCells], dict[s
     root = a.train[0][0]
     state: dict = {}
 
+    ground_z = -get_preset(a.preset).rig.lidar_height_m if lift == "ground" else None
+
     def compute(pair):
         if not state:  # the teacher and its PCA basis only when some cells are not cached
             state["teacher"], state["basis"] = _teacher_and_basis(a)
         return sequence_teacher_cells(state["teacher"], pair[0], pair[1], spec, state["basis"], every=a.every,
-                                      scale=a.teacher_scale, progress=True)  # fmt: skip
+                                      scale=a.teacher_scale, ground_z_m=ground_z, progress=True)  # fmt: skip
 
     def cells(pair):
         key = (f"teacher|{a.teacher_dims}|{a.teacher_scale}|{Path(pair[0]).resolve()}|{pair[1]}|{a.every}|"
-               f"{Path(root).resolve()}")  # fmt: skip
+               f"{Path(root).resolve()}" + ("" if lift == "lidar" else f"|{lift}|{a.preset}"))  # fmt: skip
         return _cached(cache, key, lambda: compute(pair))
 
     return [cells(p) for p in a.train], {k: cells(p) for k, p in held.items()}
@@ -188,6 +193,8 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=2, help="use every n-th frame")
     ap.add_argument("--no-untrained", action="store_true", help="skip the untrained network")
     ap.add_argument("--teacher", action="store_true", help="also probe the teacher's features lifted by the LiDAR")
+    ap.add_argument("--teacher-ground", action="store_true", help="also probe the teacher's features read at every "
+                    "cell's ground point (what a ground-sampling student could read at best)")
     ap.add_argument("--teacher-scale", type=float, default=1.0, help="image scale before the ViT")
     ap.add_argument("--teacher-dims", type=int, default=64, help="PCA dimensions of the teacher's tokens")
     ap.add_argument("--preset", default="lab")
@@ -225,6 +232,8 @@ def main() -> None:
             sets[f"{name} semantic head (LiDAR lift)"] = _semantic_cells(Path(run), a, held, cache, lift="lidar")
     if a.teacher:
         sets["teacher (LiDAR lift)"] = _teacher_cells(a, held, cache)
+    if a.teacher_ground:
+        sets["teacher (ground points)"] = _teacher_cells(a, held, cache, lift="ground")
     views = {"all FOV cells": None}
     # the cells with a LiDAR return the camera sees (where a LiDAR-lifted map has a value), for every model alike
     tr, te = _return_cells(a, held, cache)

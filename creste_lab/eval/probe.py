@@ -30,7 +30,7 @@ from creste_lab.reward.evaluate import CLASS_GROUPS, class_group_index, pairwise
 __all__ = ["PROBE_TASKS", "ProbeCells", "LinearProbe", "fit_linear_probe", "probe_cells", "range_features",
            "probe_report", "pooled", "subset", "teacher_bev",
            "sequence_probe_cells", "sequence_teacher_cells", "sequence_return_cells", "student_semantic_bev",
-           "lidar_lift"]  # fmt: skip
+           "lidar_lift", "ground_lift"]  # fmt: skip
 
 log = logging.getLogger(__name__)
 
@@ -282,12 +282,14 @@ def sequence_probe_cells(pipeline, root, sequence: str, *, every: int = 2, progr
 
 
 def teacher_bev(frame, teacher, grid, basis: np.ndarray | None = None, *, stride: int = 14,
-                scale: float = 1.0) -> np.ndarray:  # fmt: skip
+                scale: float = 1.0, ground_z_m: float | None = None) -> np.ndarray:  # fmt: skip
     """The foundation model's view in BEV: each LiDAR return carries the ViT patch feature of its pixel.
 
     The upper reference of the probe benchmark: what a linear probe reads from the teacher's features placed
     on the grid by the LiDAR (no learned depth, no student). Every cell holds the mean feature of the returns
-    that land in it (0 where none).
+    that land in it (0 where none). With ``ground_z_m`` every cell instead reads the patch where its ground point
+    is seen (:func:`ground_lift`): what a student that samples its semantic map at the ground
+    (``EncoderConfig.semantic_lift = "ground"``) could read at best from this teacher.
 
     Args:
         frame: a :class:`~creste_lab.types.SensorFrame`.
@@ -296,6 +298,7 @@ def teacher_bev(frame, teacher, grid, basis: np.ndarray | None = None, *, stride
         basis: optional (D, K) projection of the ViT's D-dimensional tokens (e.g. a PCA basis).
         stride: the ViT's patch stride.
         scale: the image is scaled by this before the ViT (:meth:`~creste_lab.labels.teacher.DinoTeacher.input_size`).
+        ground_z_m: None: lift by the LiDAR; else the flat ground's z in the LiDAR frame (``-lidar_height_m``).
 
     Returns:
         (K or D, rows, cols) float32.
@@ -303,7 +306,39 @@ def teacher_bev(frame, teacher, grid, basis: np.ndarray | None = None, *, stride
     cal = frame.calib
     hw = teacher.input_size(cal.height_px, cal.width_px, scale=scale, stride=stride)
     tf = teacher.features(frame.image_rgb, input_hw=hw, stride=stride)
-    return lidar_lift(frame, tf.features if basis is None else tf.features @ basis, grid)
+    feats = tf.features if basis is None else tf.features @ basis
+    return lidar_lift(frame, feats, grid) if ground_z_m is None else ground_lift(frame, feats, grid, ground_z_m)
+
+
+def ground_lift(frame, features: np.ndarray, grid, ground_z_m: float) -> np.ndarray:
+    """Place an image-aligned feature grid in BEV by a flat ground: each cell takes the feature where its centre on
+    the plane ``z = ground_z_m`` (LiDAR frame) is seen, from the feature cell of that pixel (0 where it is outside
+    the image or behind the camera; no visibility test).
+
+    Args:
+        frame: a :class:`~creste_lab.types.SensorFrame` (its calibration and image size).
+        features: (h, w, C) features on a regular grid over the whole image.
+        grid: the BEV grid (LiDAR frame).
+        ground_z_m: the ground's z in the LiDAR frame.
+
+    Returns:
+        (C, rows, cols) float32.
+    """
+    from creste_lab.geometry import project_points, transform_points
+
+    cal = frame.calib
+    h, w = features.shape[:2]
+    xy = grid.cell_centres().reshape(-1, 2)
+    pts = np.concatenate([xy, np.full((len(xy), 1), float(ground_z_m))], 1)
+    uv, z = project_points(cal.K, transform_points(np.asarray(cal.T_rect_lidar, np.float64), pts))
+    with np.errstate(invalid="ignore"):  # every cell: no z-buffer, many far cells share a pixel
+        k = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cal.width_px) & (uv[:, 1] >= 0) & (uv[:, 1] < cal.height_px)
+    uv = uv[k]
+    row = np.clip((uv[:, 1] / cal.height_px * h).astype(np.int64), 0, h - 1)
+    col = np.clip((uv[:, 0] / cal.width_px * w).astype(np.int64), 0, w - 1)
+    out = np.zeros((grid.rows * grid.cols, features.shape[2]), np.float32)
+    out[np.flatnonzero(k)] = features[row, col]
+    return out.T.reshape(-1, grid.rows, grid.cols)
 
 
 def lidar_lift(frame, features: np.ndarray, grid) -> np.ndarray:
@@ -338,9 +373,12 @@ def lidar_lift(frame, features: np.ndarray, grid) -> np.ndarray:
 
 
 def sequence_teacher_cells(teacher, root, sequence: str, spec, basis: np.ndarray | None = None, *, every: int = 2,
-                           scale: float = 1.0, progress: bool = False) -> ProbeCells:  # fmt: skip
-    """:func:`sequence_probe_cells` for :func:`teacher_bev` maps on the reward grid ``spec``."""
-    return _sequence_cells(root, sequence, spec, lambda f: teacher_bev(f, teacher, spec.grid, basis, scale=scale),
+                           scale: float = 1.0, ground_z_m: float | None = None,
+                           progress: bool = False) -> ProbeCells:  # fmt: skip
+    """:func:`sequence_probe_cells` for :func:`teacher_bev` maps on the reward grid ``spec`` (LiDAR-lifted, or read
+    at each cell's ground point with ``ground_z_m``)."""
+    return _sequence_cells(root, sequence, spec,
+                           lambda f: teacher_bev(f, teacher, spec.grid, basis, scale=scale, ground_z_m=ground_z_m),
                            every=every, desc="teacher cells", progress=progress)  # fmt: skip
 
 

@@ -182,3 +182,33 @@ def test_return_cells_mark_exactly_the_cells_a_lidar_lifted_map_fills():
     assert cells.features.shape == (2 * int(fov.sum()), 1)
     np.testing.assert_array_equal(cells.features[:, 0] > 0, filled)
     assert 0.02 < filled.mean() < 0.5  # a 32-beam LiDAR sees a minority of the FOV cells
+
+
+def test_ground_lift_agrees_with_the_lidar_lift_of_returns_on_the_ground_and_fills_every_seen_cell():
+    import dataclasses
+
+    from creste_lab.config import get_preset
+    from creste_lab.data.coda import CodaDataset
+    from creste_lab.data.samples import SAMPLE_SEQUENCE, sample_root
+    from creste_lab.eval.probe import ground_lift, lidar_lift
+
+    frame = CodaDataset(sample_root()).frame(SAMPLE_SEQUENCE, 0)
+    grid = BevGrid(rows=64, cols=128, resolution_m=0.2, x_max_m=12.8, y_max_m=12.8)
+    z = -get_preset("lab").rig.lidar_height_m
+    centres = grid.cell_centres()
+    # one synthetic return at every cell's ground point: the LiDAR lift keeps only the z-buffer's winners
+    xy = centres.reshape(-1, 2)
+    on_ground = dataclasses.replace(frame, points_lidar=np.c_[xy, np.full(len(xy), z), np.zeros(len(xy))].astype(np.float32))
+    r, c = np.meshgrid(np.arange(16), np.arange(19), indexing="ij")
+    feats = np.stack([r + 1, c + 1], -1).astype(np.float32)  # (feature row + 1, feature column + 1): never 0
+    lifted, sampled = lidar_lift(on_ground, feats, grid), ground_lift(frame, feats, grid, z)
+    assert sampled.shape == (2, 64, 128)
+    by_lidar, seen = lifted[0] > 0, sampled[0] > 0
+    np.testing.assert_array_equal(sampled[:, by_lidar], lifted[:, by_lidar])
+    assert np.all(by_lidar <= seen) and seen.sum() > 1.5 * by_lidar.sum()  # far cells share pixels: sampling fills them
+    assert not seen[centres[..., 0] < 0].any() and np.all(sampled[:, ~seen] == 0)  # nothing behind the camera
+    ahead = (np.abs(centres[..., 1]) < 0.15) & (centres[..., 0] > 2) & (centres[..., 0] < 12)
+    assert seen[ahead].all()
+    order = np.argsort(centres[..., 0][ahead])
+    rows = sampled[0][ahead][order]
+    assert np.all(np.diff(rows) <= 0) and rows[0] > rows[-1]  # farther ground is seen higher in the image
