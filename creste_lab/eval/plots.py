@@ -43,7 +43,7 @@ def plot_mission_map(
     Returns:
         ``ax``.
     """
-    from creste_lab.viz.mpl import terrain_to_rgb
+    from creste_lab.viz.mpl import terrain_patches, terrain_to_rgb
 
     route = log.mission.route_xy_m
     lo = np.minimum(route.min(0), log.pose[:, :2].min(0) if len(log.pose) else route.min(0)) - margin_m
@@ -61,7 +61,8 @@ def plot_mission_map(
         g.y0_m + i0 * g.resolution_m,
         g.y0_m + i1 * g.resolution_m,
     )
-    ax.imshow(terrain_to_rgb(world.terrain[i0:i1, j0:j1]), origin="lower", extent=ext, interpolation="nearest")
+    crop = world.terrain[i0:i1, j0:j1]
+    ax.imshow(terrain_to_rgb(crop), origin="lower", extent=ext, interpolation="nearest")
     ax.plot(route[:, 0], route[:, 1], "k--", lw=1.2, label="OSM route")
     sg = log.mission.subgoals_xy_m
     ax.plot(sg[:, 0], sg[:, 1], "o", ms=3, mfc="white", mec="k", lw=0, label="subgoals (10 m)")
@@ -87,7 +88,8 @@ def plot_mission_map(
     ax.set_aspect("equal")
     ax.set_xlabel("east [m]")
     ax.set_ylabel("north [m]")
-    ax.legend(fontsize=7, loc="best", framealpha=0.85)
+    handles, _ = ax.get_legend_handles_labels()
+    ax.legend(handles=handles + terrain_patches(crop), fontsize=7, loc="best", framealpha=0.85, ncol=2)
     if title is None:
         title = (f"{log.method}: {log.mission.name}, {log.mission.length_m:.0f} m route, "
                  f"{len(log.interventions)} interventions, {log.distance_m:.0f} m driven")  # fmt: skip

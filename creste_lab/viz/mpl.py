@@ -21,6 +21,7 @@ __all__ = [
     "plot_bev_path",
     "plot_world_map",
     "terrain_legend",
+    "terrain_patches",
     "LETHAL_COLOR",
     "plot_bev_map",
     "plot_bev_cost",
@@ -66,13 +67,16 @@ def _rgb01(rgb: tuple[int, int, int]) -> tuple[float, float, float]:
     return r / 255, g / 255, b / 255
 
 
-def terrain_legend(ax: Axes, classes: np.ndarray | None = None, **kw) -> Axes:
-    """Add a legend of the terrain classes present in ``classes`` (all if None)."""
+def terrain_patches(classes: np.ndarray | None = None) -> list[Patch]:
+    """Legend patches (the display colour, the class name) of the terrain classes present in ``classes`` (all if None)."""
     present = sorted(set(np.unique(classes).tolist())) if classes is not None else [int(t) for t in Terrain]
     known = {int(t) for t in Terrain}
-    handles = [Patch(color=_rgb01(TERRAIN_RGB[Terrain(c)]), label=Terrain(c).name.lower())
-               for c in present if c in known]  # fmt: skip
-    ax.legend(handles=handles, fontsize=7, loc=kw.pop("loc", "upper right"), framealpha=0.8, **kw)
+    return [Patch(color=_rgb01(TERRAIN_RGB[Terrain(c)]), label=Terrain(c).name.lower()) for c in present if c in known]
+
+
+def terrain_legend(ax: Axes, classes: np.ndarray | None = None, **kw) -> Axes:
+    """Add a legend of the terrain classes present in ``classes`` (all if None)."""
+    ax.legend(handles=terrain_patches(classes), fontsize=7, loc=kw.pop("loc", "upper right"), framealpha=0.8, **kw)
     return ax
 
 

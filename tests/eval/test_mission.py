@@ -187,6 +187,19 @@ class TestClosedLoop:
         np.testing.assert_array_equal(back.pose, log.pose)
         np.testing.assert_array_equal(back.arc_index, log.arc_index)
         assert back.interventions == log.interventions and back.success == log.success
+        # the map figure names what it draws: the paths and every terrain class in view, nothing else
+        import matplotlib.pyplot as plt
+
+        from creste_lab.eval.plots import plot_mission_map
+
+        fig, ax = plt.subplots()
+        plot_mission_map(ax, street, log)
+        labels = [t.get_text() for t in ax.get_legend().get_texts()]
+        plt.close(fig)
+        assert {"OSM route", "driven", "start", "goal"} <= set(labels)
+        present = {Terrain(int(c)).name.lower() for c in np.unique(street.terrain)}
+        assert {"road", "sidewalk", "grass"} <= set(labels) and set(labels) - {"OSM route", "subgoals (10 m)", "driven",
+                                                                                "start", "goal"} <= present  # fmt: skip
 
     def test_geometric_gets_intervened_off_the_sidewalk(self, street):
         # the route runs on the grass beside the sidewalk; the oracle keeps to the paving, the
