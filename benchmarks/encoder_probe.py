@@ -184,7 +184,8 @@ def _semantic_cells(run: Path, a, held: dict, cache: Path,
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--encoder", nargs="+", required=True, help="NAME=EXPORT_DIR (encoder exports)")
+    ap.add_argument("--encoder", nargs="*", default=[], help="NAME=EXPORT_DIR (encoder exports; none: only the "
+                    "teacher's views, e.g. on drives of another rig)")
     ap.add_argument("--train", nargs="+", required=True, type=_pair, help="ROOT:SEQUENCE of the training areas")
     ap.add_argument("--heldout", nargs="+", required=True, help="NAME=ROOT:SEQUENCE of held-out areas")
     ap.add_argument("--semantic", nargs="*", default=[], help="NAME=RUN_DIR (a train-encoder run with export/): "
@@ -222,9 +223,6 @@ def main() -> None:
     sets: dict[str, tuple[list[ProbeCells], dict[str, ProbeCells]]] = {}
     for name, enc in encoders.items():
         sets[name] = _encoder_cells(Path(enc), a, held, cache)
-    first = next(iter(sets))
-    sets["position only"] = ([range_features(c) for c in sets[first][0]],
-                             {k: range_features(v) for k, v in sets[first][1].items()})  # fmt: skip
     for spec in a.semantic:
         name, _, run = spec.partition("=")
         sets[f"{name} semantic head"] = _semantic_cells(Path(run), a, held, cache)
@@ -234,6 +232,11 @@ def main() -> None:
         sets["teacher (LiDAR lift)"] = _teacher_cells(a, held, cache)
     if a.teacher_ground:
         sets["teacher (ground points)"] = _teacher_cells(a, held, cache, lift="ground")
+    if not sets:
+        ap.error("nothing to probe: give --encoder, --semantic, --teacher or --teacher-ground")
+    first = next(iter(sets))  # every set holds the same cells in the same order
+    sets["position only"] = ([range_features(c) for c in sets[first][0]],
+                             {k: range_features(v) for k, v in sets[first][1].items()})  # fmt: skip
     views = {"all FOV cells": None}
     # the cells with a LiDAR return the camera sees (where a LiDAR-lifted map has a value), for every model alike
     tr, te = _return_cells(a, held, cache)

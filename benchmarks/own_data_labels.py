@@ -29,9 +29,9 @@ import numpy as np
 import torch
 
 from creste_lab.data.samples import SAMPLE_SEQUENCE, sample_root
-from creste_lab.polyline import arc_length_m
 from creste_lab.reward.annotations import AnnotationStore
 from creste_lab.reward.config import get_reward_preset
+from creste_lab.reward.counterfactuals import lateral_detour
 from creste_lab.reward.demos import rasterise_path, sequence_demo_set
 from creste_lab.reward.train import load_checkpoint, predict_reward
 from creste_lab.runtime import CrestePipeline, RuntimeConfig
@@ -40,15 +40,6 @@ from creste_lab.runtime.weights import encoder_window_features, train_runtime_re
 from creste_lab.viz.drawing import save_drawn_counterfactual
 
 FRAMES = (0, 8, 16, 24)
-
-
-def drawn_detour(expert: np.ndarray) -> np.ndarray:
-    """The expert's first metre, then up to 2.5 m to its left (a half sine), back by its end."""
-    s = arc_length_m(expert)
-    side = np.stack([-np.gradient(expert[:, 1]), np.gradient(expert[:, 0])], 1)
-    side /= np.linalg.norm(side, axis=1, keepdims=True).clip(1e-9)
-    bump = 2.5 * np.sin(np.pi * np.clip((s - 1.0) / max(s[-1] - 1.0, 1e-9), 0, 1))
-    return expert + bump[:, None] * side
 
 
 def _prepare(encoder: Path, work: Path):
@@ -63,7 +54,7 @@ def _prepare(encoder: Path, work: Path):
     demos = sequence_demo_set(recorded, SAMPLE_SEQUENCE, frames=list(FRAMES),
                               features=encoder_window_features(pipe, recorded, SAMPLE_SEQUENCE))  # fmt: skip
     store = AnnotationStore(work / "labels")
-    drawn = {w.frame: drawn_detour(w.path_ego) for w in demos.windows}
+    drawn = {w.frame: lateral_detour(w.path_ego, 2.5, leave_after_m=1.0) for w in demos.windows}
     for w in demos.windows:
         if (w.sequence, w.frame) not in store:
             save_drawn_counterfactual(store, w.sequence, w.frame, w.path_ego, drawn[w.frame], annotator="study",

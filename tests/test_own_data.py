@@ -17,7 +17,7 @@ import torch
 from creste_lab.data.coda import CodaDataset
 from creste_lab.data.groundtruth import has_ground_truth
 from creste_lab.data.samples import SAMPLE_SEQUENCE, sample_root
-from creste_lab.polyline import arc_length_m
+from creste_lab.reward.counterfactuals import lateral_detour
 
 CORE = ("labels", "encoder", "reward", "planning", "runtime", "data")
 PACKAGE = Path(__file__).resolve().parents[1] / "creste_lab"
@@ -95,15 +95,6 @@ def recorded(tmp_path_factory) -> Path:
     return root
 
 
-def _drawn_detour(expert: np.ndarray) -> np.ndarray:
-    """What a person draws: the expert's first metre, then 2.5 m to the left of it, back by the end."""
-    s = arc_length_m(expert)
-    side = np.stack([-np.gradient(expert[:, 1]), np.gradient(expert[:, 0])], 1)
-    side /= np.linalg.norm(side, axis=1, keepdims=True).clip(1e-9)
-    bump = 2.5 * np.sin(np.pi * np.clip((s - 1.0) / max(s[-1] - 1.0, 1e-9), 0, 1))
-    return expert + bump[:, None] * side
-
-
 @pytest.mark.slow
 def test_train_label_retrain_and_run_without_ground_truth(recorded, tmp_path):
     from creste_lab.commands.runtime import run
@@ -139,7 +130,7 @@ def test_train_label_retrain_and_run_without_ground_truth(recorded, tmp_path):
     assert demos.cost is None
     drawn = {}
     for w in demos.windows:
-        drawn[w.frame] = _drawn_detour(w.path_ego)
+        drawn[w.frame] = lateral_detour(w.path_ego, 2.5, leave_after_m=1.0)
         save_drawn_counterfactual(store, w.sequence, w.frame, w.path_ego, drawn[w.frame], annotator="tester",
                                   pose_xyyaw=w.pose_xyyaw)  # fmt: skip
     assert len(store) == 4

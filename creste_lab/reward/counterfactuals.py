@@ -28,7 +28,8 @@ from scipy.interpolate import make_interp_spline
 from creste_lab.polyline import arc_length_m, hausdorff_m
 from creste_lab.reward.config import CounterfactualConfig
 
-__all__ = ["CandidateSet", "paper_counterfactuals", "reference_counterfactuals", "generate_counterfactuals", "resample_n"]
+__all__ = ["CandidateSet", "paper_counterfactuals", "reference_counterfactuals", "generate_counterfactuals", "resample_n",
+           "lateral_detour"]
 
 
 @dataclass(frozen=True)
@@ -58,6 +59,42 @@ def resample_n(xy: np.ndarray, n: int) -> np.ndarray:
     out = np.stack([np.interp(t, s, xy[:, 0]), np.interp(t, s, xy[:, 1])], -1)
     out[0], out[-1] = xy[0], xy[-1]
     return out
+
+
+def lateral_detour(path_xy: np.ndarray, offset_m: float = 2.5, *, leave_after_m: float = 1.0) -> np.ndarray:
+    """The detour a person draws beside a path: its first ``leave_after_m``, then out to ``offset_m`` to its left
+    (negative: right) along a half sine in arc length, back onto it by its end.
+
+    Each point moves along the path's left normal, so the detour has the path's point count and end points. The
+    own-data test and ``benchmarks/own_data_labels.py`` label it as a person would.
+
+    Args:
+        path_xy: (T, 2) the path, T ≥ 2, metres.
+        offset_m: the largest lateral offset (at the middle of the part after ``leave_after_m``).
+        leave_after_m: arc length kept on the path first.
+
+    Returns:
+        (T, 2) float64.
+
+    Raises:
+        ValueError: on a path that is not (T ≥ 2, 2) or a negative ``leave_after_m``.
+
+    Example:
+        >>> d = lateral_detour(np.c_[np.linspace(0.0, 5.0, 11), np.zeros(11)], 2.0)
+        >>> d[:3, 1].tolist(), round(float(d[:, 1].max()), 3), d[-1].tolist()
+        ([0.0, 0.0, 0.0], 2.0, [5.0, 0.0])
+    """
+    xy = np.asarray(path_xy, dtype=np.float64)
+    if xy.ndim != 2 or xy.shape[1] != 2 or len(xy) < 2:
+        raise ValueError(f"lateral_detour: path_xy must be (T >= 2, 2), got {xy.shape}")
+    if not leave_after_m >= 0:
+        raise ValueError(f"lateral_detour: leave_after_m must be >= 0, got {leave_after_m}")
+    s = arc_length_m(xy)
+    side = np.stack([-np.gradient(xy[:, 1]), np.gradient(xy[:, 0])], 1)
+    side /= np.linalg.norm(side, axis=1, keepdims=True).clip(1e-9)
+    frac = np.clip((s - leave_after_m) / max(s[-1] - leave_after_m, 1e-9), 0, 1)
+    bump = np.where(frac < 1, offset_m * np.sin(np.pi * frac), 0.0)  # exactly back on the path at its end
+    return xy + bump[:, None] * side
 
 
 def _prepare(expert_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -9,6 +9,7 @@ from creste_lab.polyline import hausdorff_m
 from creste_lab.reward.config import CounterfactualConfig
 from creste_lab.reward.counterfactuals import (
     generate_counterfactuals,
+    lateral_detour,
     paper_counterfactuals,
     reference_counterfactuals,
     resample_n,
@@ -87,7 +88,27 @@ def test_resample_n() -> None:
     np.testing.assert_allclose(out, [[0, 0], [0.5, 0], [1, 0], [1, 0.5], [1, 1]])
 
 
+def test_lateral_detour_keeps_the_start_swings_left_and_returns() -> None:
+    d = lateral_detour(TURN_BACK, 1.5, leave_after_m=1.0)
+    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(TURN_BACK, axis=0), axis=1))]
+    np.testing.assert_array_equal(d[s <= 1.0], TURN_BACK[s <= 1.0])
+    np.testing.assert_array_equal(d[-1], TURN_BACK[-1])
+    off = d - TURN_BACK
+    tangent = np.gradient(TURN_BACK, axis=0)
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    left = tangent[:, 0] * off[:, 1] - tangent[:, 1] * off[:, 0]  # the offset's component along the left normal
+    assert np.all(left >= -1e-12)  # every point moved to the path's left (the turn's inside here)
+    np.testing.assert_allclose(left, np.linalg.norm(off, axis=1), atol=1e-12)  # along the normal only
+    assert np.linalg.norm(off, axis=1).max() == pytest.approx(1.5, abs=0.02)
+    right = lateral_detour(STRAIGHT, -2.0)
+    assert right[:, 1].min() == pytest.approx(-2.0, abs=0.01) and right[:, 1].max() == 0.0
+
+
 def test_exceptions() -> None:
+    with pytest.raises(ValueError, match=r"lateral_detour: path_xy must be \(T >= 2, 2\)"):
+        lateral_detour(np.zeros((1, 2)))
+    with pytest.raises(ValueError, match="leave_after_m"):
+        lateral_detour(STRAIGHT, leave_after_m=-1.0)
     with pytest.raises(ValueError, match="too short"):
         paper_counterfactuals(np.zeros((10, 2)), np.random.default_rng(0))
     with pytest.raises(ValueError, match=r"\(T >= 2, 2\)"):
