@@ -12,7 +12,9 @@ lab preset on ground-truth classes) or by mean reward per cell (``--rank per-cel
 
     python benchmarks/own_data_labels.py --encoder shipped=creste_lab/weights/lab/encoder --seeds 0 1 2 3
 
-Every training run is cached under ``--work`` (a finished run is skipped), so an interrupted study resumes.
+Every training run is cached under ``--work`` (a finished run is skipped), so an interrupted study resumes. The
+moves depend on the thread count (float reductions in another order): the logged table used torch's default, two
+threads; ``--threads 1`` gives +0.80 instead of +1.35 for the ground-sampled export's seed 0 per cell.
 Log: ``docs/reward.md`` §3.3.
 """
 
