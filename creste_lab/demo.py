@@ -231,10 +231,18 @@ def _reward_stage(root: Path, seq: str, encoder_dir: Path, reward_dirs: dict[str
     summary["reward.bad_counterfactuals"] = float(rep["bad_counterfactuals"])
     k = next((i for i, a in enumerate(ann_list) if a is not None and a.bad), 0)
     grid = demos.grid
-    fig, axes = plt.subplots(1, len(rewards), figsize=(4.2 * len(rewards), 3.2))
-    for ax, (name, r) in zip(np.atleast_1d(axes), rewards.items()):
-        im = ax.imshow(r[k].numpy(), cmap="viridis", extent=(-grid.y_max_m, -grid.y_min_m, grid.x_min_m, grid.x_max_m))
-        fig.colorbar(im, ax=ax, fraction=0.046, pad=0.03, label="reward r(s), a.u. (higher = preferred)")
+    truth = demos.cost is not None  # the hidden operator cost beside the learned rewards (the sample has it)
+    fig, axes = plt.subplots(1, len(rewards) + truth, figsize=(4.2 * (len(rewards) + truth), 3.2))
+    ext = (-grid.y_max_m, -grid.y_min_m, grid.x_min_m, grid.x_max_m)
+    panels = list(rewards.items()) + ([("true cost (hidden; white: lethal)", None)] if truth else [])
+    for ax, (name, r) in zip(np.atleast_1d(axes), panels):
+        if r is None:
+            c = np.ma.masked_invalid(np.where(np.isfinite(demos.cost[k].numpy()), demos.cost[k].numpy(), np.nan))
+            im = ax.imshow(c, cmap="magma_r", extent=ext)
+            fig.colorbar(im, ax=ax, fraction=0.046, pad=0.03, label="operator cost per metre (higher = avoided)")
+        else:
+            im = ax.imshow(r[k].numpy(), cmap="viridis", extent=ext)
+            fig.colorbar(im, ax=ax, fraction=0.046, pad=0.03, label="reward r(s), a.u. (higher = preferred)")
         ax.set_xlabel("right of the robot (m)", fontsize=8)
         ax.set_ylabel("ahead (m)", fontsize=8)
         w = demos.windows[k]
