@@ -24,7 +24,7 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -234,10 +234,10 @@ def _reward_stage(root: Path, seq: str, encoder_dir: Path, reward_dirs: dict[str
     truth = demos.cost is not None  # the hidden operator cost beside the learned rewards (the sample has it)
     fig, axes = plt.subplots(1, len(rewards) + truth, figsize=(4.2 * (len(rewards) + truth), 3.2))
     ext = (-grid.y_max_m, -grid.y_min_m, grid.x_min_m, grid.x_max_m)
-    panels = list(rewards.items()) + ([("true cost (hidden; white: lethal)", None)] if truth else [])
+    panels: list[tuple[str, Any]] = [*rewards.items(), *([("true cost (hidden; white: lethal)", None)] if truth else [])]
     for ax, (name, r) in zip(np.atleast_1d(axes), panels):
-        if r is None:
-            c = np.ma.masked_invalid(np.where(np.isfinite(demos.cost[k].numpy()), demos.cost[k].numpy(), np.nan))
+        if r is None and demos.cost is not None:
+            c = np.ma.masked_invalid(demos.cost[k].numpy())  # +inf (lethal) masked: the axes' white shows
             im = ax.imshow(c, cmap="magma_r", extent=ext)
             fig.colorbar(im, ax=ax, fraction=0.046, pad=0.03, label="operator cost per metre (higher = avoided)")
         else:
