@@ -212,9 +212,9 @@ class TestRankingLoss:
         r = torch.tensor([[[0.2, 0.5, 0.1, 0.1, 0.1]]], requires_grad=True)
         # R_E = (0.2 + 0.5) / 2 = 0.35; per cell R_S = (0.5 + 0.3) / 4 = 0.2; per expert cell it would be 0.8 / 2 = 0.4
         loss = counterfactual_ranking_loss(r, e, s, w, temperature=0.5, per_cell=True)
-        assert float(loss) == pytest.approx(math.log1p(math.exp((0.2 - 0.35) / 0.5)), rel=1e-6)
+        assert float(loss.detach()) == pytest.approx(math.log1p(math.exp((0.2 - 0.35) / 0.5)), rel=1e-6)
         plain = counterfactual_ranking_loss(r, e, s, w, temperature=0.5)
-        assert float(plain) == pytest.approx(math.log1p(math.exp((0.4 - 0.35) / 0.5)), rel=1e-6)
+        assert float(plain.detach()) == pytest.approx(math.log1p(math.exp((0.4 - 0.35) / 0.5)), rel=1e-6)
         loss.backward()
         g = r.grad[0, 0]
         # the candidate's own cells get 1/4 of the push each, the expert's 1/2; the shared cell both (1/4 − 1/2 < 0)
