@@ -24,7 +24,7 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -231,28 +231,27 @@ def _reward_stage(root: Path, seq: str, encoder_dir: Path, reward_dirs: dict[str
     summary["reward.bad_counterfactuals"] = float(rep["bad_counterfactuals"])
     k = next((i for i, a in enumerate(ann_list) if a is not None and a.bad), 0)
     grid = demos.grid
-    truth = demos.cost is not None  # the hidden operator cost beside the learned rewards (the sample has it)
-    fig, axes = plt.subplots(1, len(rewards) + truth, figsize=(4.2 * (len(rewards) + truth), 3.2))
+    panels = len(rewards) + (demos.cost is not None)  # the hidden operator cost beside them (the sample has it)
+    fig, axes = plt.subplots(1, panels, figsize=(4.2 * panels, 3.2))
+    axes = np.atleast_1d(axes)
     ext = (-grid.y_max_m, -grid.y_min_m, grid.x_min_m, grid.x_max_m)
-    panels: list[tuple[str, Any]] = [*rewards.items(), *([("true cost (hidden; white: lethal)", None)] if truth else [])]
-    for ax, (name, r) in zip(np.atleast_1d(axes), panels):
-        if r is None and demos.cost is not None:
-            c = np.ma.masked_invalid(demos.cost[k].numpy())  # +inf (lethal) masked: the axes' white shows
-            im = ax.imshow(c, cmap="magma_r", extent=ext)
-            fig.colorbar(im, ax=ax, fraction=0.046, pad=0.03, label="operator cost per metre (higher = avoided)")
-        else:
-            im = ax.imshow(r[k].numpy(), cmap="viridis", extent=ext)
-            fig.colorbar(im, ax=ax, fraction=0.046, pad=0.03, label="reward r(s), a.u. (higher = preferred)")
+    for ax, (name, r) in zip(axes, rewards.items()):
+        im = ax.imshow(r[k].numpy(), cmap="viridis", extent=ext)
+        fig.colorbar(im, ax=ax, fraction=0.046, pad=0.03, label="reward r(s), a.u. (higher = preferred)")
+        ax.set_title(name, fontsize=9)
+    if demos.cost is not None:
+        im = axes[-1].imshow(np.ma.masked_invalid(demos.cost[k].numpy()), cmap="magma_r", extent=ext)  # lethal: white
+        fig.colorbar(im, ax=axes[-1], fraction=0.046, pad=0.03, label="operator cost per metre (higher = avoided)")
+        axes[-1].set_title("true cost (hidden; white: lethal)", fontsize=9)
+    w, a = demos.windows[k], ann_list[k]
+    for ax in axes:
         ax.set_xlabel("right of the robot (m)", fontsize=8)
         ax.set_ylabel("ahead (m)", fontsize=8)
-        w = demos.windows[k]
         ax.plot(-w.path_ego[:, 1], w.path_ego[:, 0], "m-", lw=2, label="expert")
-        a = ann_list[k]
         if a is not None:
             for j, bad in enumerate(a.bad):
                 ax.plot(-bad[:, 1], bad[:, 0], "r--", lw=1, label="bad counterfactual" if j == 0 else None)
-        ax.set_title(name, fontsize=9)
-    np.atleast_1d(axes)[0].legend(fontsize=7, loc="lower left")
+    axes[0].legend(fontsize=7, loc="lower left")
     fig.tight_layout()
     figs["reward"] = _save(fig, out / "reward.png")
 

@@ -310,6 +310,13 @@ def teacher_bev(frame, teacher, grid, basis: np.ndarray | None = None, *, stride
     return lidar_lift(frame, feats, grid) if ground_z_m is None else ground_lift(frame, feats, grid, ground_z_m)
 
 
+def _feature_cell(uv: np.ndarray, cal, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """(row, col) of the feature-grid cell (an h × w grid over the whole image) holding each pixel (u, v)."""
+    row = np.clip((uv[:, 1] / cal.height_px * h).astype(np.int64), 0, h - 1)
+    col = np.clip((uv[:, 0] / cal.width_px * w).astype(np.int64), 0, w - 1)
+    return row, col
+
+
 def ground_lift(frame, features: np.ndarray, grid, ground_z_m: float) -> np.ndarray:
     """Place an image-aligned feature grid in BEV by a flat ground: each cell takes the feature where its centre on
     the plane ``z = ground_z_m`` (LiDAR frame) is seen, from the feature cell of that pixel (0 where it is outside
@@ -334,8 +341,7 @@ def ground_lift(frame, features: np.ndarray, grid, ground_z_m: float) -> np.ndar
     with np.errstate(invalid="ignore"):  # every cell: no z-buffer, many far cells share a pixel
         k = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cal.width_px) & (uv[:, 1] >= 0) & (uv[:, 1] < cal.height_px)
     uv = uv[k]
-    row = np.clip((uv[:, 1] / cal.height_px * h).astype(np.int64), 0, h - 1)
-    col = np.clip((uv[:, 0] / cal.width_px * w).astype(np.int64), 0, w - 1)
+    row, col = _feature_cell(uv, cal, h, w)
     out = np.zeros((grid.rows * grid.cols, features.shape[2]), np.float32)
     out[np.flatnonzero(k)] = features[row, col]
     return out.T.reshape(-1, grid.rows, grid.cols)
@@ -359,8 +365,7 @@ def lidar_lift(frame, features: np.ndarray, grid) -> np.ndarray:
     proj = project_lidar_to_image(frame.points_lidar, cal.K, cal.T_rect_lidar, cal.height_px, cal.width_px)
     k = proj.kept
     uv = proj.uv[k]
-    row = np.clip((uv[:, 1] / cal.height_px * h).astype(np.int64), 0, h - 1)
-    col = np.clip((uv[:, 0] / cal.width_px * w).astype(np.int64), 0, w - 1)
+    row, col = _feature_cell(uv, cal, h, w)
     f = features[row, col]
     rc, inside = grid.world_to_index(frame.points_lidar[k, :2].astype(np.float64))
     rc, f = rc[inside], f[inside]
