@@ -151,6 +151,7 @@ def sim_generate(
     num_cars: int | None = None,
     robot_clearance_m: float | None = None,
     style_seed: int | None = None,
+    camera_height_m: float | None = None,
 ) -> None:
     """Render a sequence of the embedded world into OUT (CODa layout + ground truth + manifest).
 
@@ -167,12 +168,14 @@ def sim_generate(
         robot_clearance_m: Agents step aside to keep this distance (m) from the robot (default: they ignore it).
         style_seed: Render under a random light, sky and palette of this seed (domain randomisation; default: the
             area's own style).
+        camera_height_m: Mount the camera this high above the ground, metres (default: the preset's rig, 0.6 m for
+            both presets); the sequence's calibration records it.
     """
     from creste_lab.sim.generate import GenerateSpec, generate_sequence
 
     spec = GenerateSpec(preset=preset, area=area, seed=seed, num_frames=num_frames, sequence=sequence, image_format=image_format,
                         num_pedestrians=num_pedestrians, num_cars=num_cars, robot_clearance_m=robot_clearance_m,
-                        style_seed=style_seed)  # fmt: skip
+                        style_seed=style_seed, camera_height_m=camera_height_m)  # fmt: skip
     print(f"manifest: {generate_sequence(spec, out).resolve()}")
 
 

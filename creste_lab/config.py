@@ -109,6 +109,28 @@ class RigConfig:
     (:func:`~creste_lab.planning.navigator.navigator_for_rig`). It must cover the ``robot_length_m`` ×
     ``robot_width_m`` box: at least its half-diagonal ``hypot(L/2, W/2)`` (0.3553 m for 0.55 × 0.45 m)."""
 
+    @property
+    def camera_height_m(self) -> float:
+        """Height of the camera's optical centre above the ground under the robot (LiDAR height + offset z).
+
+        Example:
+            >>> round(RigConfig().camera_height_m, 2)
+            0.6
+        """
+        return self.lidar_height_m + self.camera_offset_m[2]
+
+    def with_camera_height(self, height_m: float) -> RigConfig:
+        """This rig with the camera raised or lowered to ``height_m`` above the ground (its x, y offset and pitch kept).
+
+        Example:
+            >>> RigConfig().with_camera_height(1.5).camera_offset_m
+            (0.1, 0.0, 0.75)
+        """
+        if not (math.isfinite(height_m) and height_m > 0):
+            raise ValueError(f"RigConfig.with_camera_height: height_m must be a finite height > 0 m, got {height_m}")
+        x, y, _ = self.camera_offset_m
+        return dataclasses.replace(self, camera_offset_m=(x, y, round(height_m - self.lidar_height_m, 9)))
+
     def __post_init__(self) -> None:
         if not (self.robot_length_m > 0 and self.robot_width_m > 0):
             raise ValueError(f"RigConfig: robot_length_m and robot_width_m must be > 0, got {self.robot_length_m} and "

@@ -63,7 +63,7 @@ _ROUTE, _AGENTS, _CAMERA, _LIDAR, _GPS = range(5)
 
 _AGENT_COUNTS = ("num_pedestrians", "num_cars")
 """The :class:`GenerateSpec` fields that override the preset's agent counts (``None`` = the preset's)."""
-_OPTIONAL = _AGENT_COUNTS + ("robot_clearance_m", "style_seed")
+_OPTIONAL = _AGENT_COUNTS + ("robot_clearance_m", "style_seed", "camera_height_m")
 """The :class:`GenerateSpec` fields a manifest records only when set (older manifests read the same)."""
 
 
@@ -97,6 +97,10 @@ class GenerateSpec:
     style_seed: int | None = None
     """Render the area under :func:`~creste_lab.sim.areas.randomised_style` of this seed (light, sky, palette) instead
     of its own style (domain randomisation of training data); ``None`` = the area's style."""
+    camera_height_m: float | None = None
+    """Mount the camera this high above the ground (:meth:`~creste_lab.config.RigConfig.with_camera_height`: its x, y
+    offset from the LiDAR and its pitch kept); ``None`` = the preset's rig. The calibration written with the sequence
+    records the mount, so every later stage reads it from the data."""
 
     def to_dict(self) -> dict:
         """The spec as recorded in ``manifest.json`` (optional fields only when set, so older manifests read the same)."""
@@ -111,6 +115,8 @@ class GenerateSpec:
             raise ValueError(f"GenerateSpec.robot_clearance_m must be >= 0 (or None), got {self.robot_clearance_m}")
         if self.style_seed is not None and self.style_seed < 0:
             raise ValueError(f"GenerateSpec.style_seed must be >= 0 (or None), got {self.style_seed}")
+        if self.camera_height_m is not None and not (np.isfinite(self.camera_height_m) and self.camera_height_m > 0):
+            raise ValueError(f"GenerateSpec.camera_height_m must be a height > 0 m (or None), got {self.camera_height_m}")
         if self.num_frames < 1:
             raise ValueError(f"GenerateSpec.num_frames must be >= 1, got {self.num_frames}")
         if not 0 < self.route_min_m < self.route_max_m:
@@ -168,6 +174,14 @@ def _rng(seed: int, frame: int, stream: int) -> np.random.Generator:
     return np.random.default_rng([seed, frame, stream])
 
 
+def spec_config(spec: GenerateSpec, config: PipelineConfig | None = None) -> PipelineConfig:
+    """The pipeline a spec renders with: ``config`` (default: ``spec.preset``'s) with the spec's camera mount applied."""
+    cfg = get_preset(spec.preset) if config is None else config
+    if spec.camera_height_m is not None:
+        cfg = replace(cfg, rig=cfg.rig.with_camera_height(spec.camera_height_m))
+    return cfg
+
+
 def spec_area(spec: GenerateSpec) -> AreaSpec:
     """The spec's area, under its randomised style when ``style_seed`` is set."""
     area = get_area(spec.area)
@@ -181,9 +195,9 @@ def plan_drive(spec: GenerateSpec, world: World | None = None, *,
     """Build the world, sample a route, plan the expert path and time it (no rendering).
 
     ``config`` is the pipeline whose sensors and simulator settings are used (default: ``spec.preset``'s); it must be
-    called ``spec.preset`` (the name the spec records).
+    called ``spec.preset`` (the name the spec records). The spec's ``camera_height_m``, when set, moves its camera.
     """
-    cfg = get_preset(spec.preset) if config is None else config
+    cfg = spec_config(spec, config)
     if cfg.name != spec.preset:
         raise ValueError(f"plan_drive: the pipeline config is preset {cfg.name!r} but the spec names {spec.preset!r}")
     if world is None:

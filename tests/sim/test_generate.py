@@ -264,3 +264,37 @@ def test_randomised_style_changes_the_look_only_and_is_recorded(tmp_path):
     ib = CodaDataset(tmp_path / "b").frame("0", 0).image_rgb.astype(np.int16)
     assert np.abs(ia - ib).mean() > 5.0  # another light and palette
     assert json.loads(plain.read_text())["files"] != json.loads(styled.read_text())["files"]
+
+
+def test_camera_height_raises_the_camera_only_and_is_recorded(tmp_path):
+    from creste_lab.config import RigConfig
+    from creste_lab.geometry import se3_inverse
+
+    assert RigConfig().camera_height_m == pytest.approx(0.6)  # 0.75 m LiDAR, camera 0.15 m below it
+    assert RigConfig().with_camera_height(1.5).camera_offset_m == (0.1, 0.0, 0.75)
+    with pytest.raises(ValueError, match="height_m"):
+        RigConfig().with_camera_height(0.0)
+    with pytest.raises(ValueError, match="camera_height_m"):
+        GenerateSpec(camera_height_m=-1.0)
+    assert "camera_height_m" not in GenerateSpec().to_dict()  # manifests without it read as before
+    generate_sequence(GenerateSpec(num_frames=1), tmp_path / "a", progress=False)
+    high = generate_sequence(GenerateSpec(num_frames=1, camera_height_m=1.5), tmp_path / "b", progress=False)
+    assert GenerateSpec(**json.loads(high.read_text())["spec"]) == GenerateSpec(num_frames=1, camera_height_m=1.5)
+    fa, fb = CodaDataset(tmp_path / "a").frame("0", 0), CodaDataset(tmp_path / "b").frame("0", 0)
+    # The calibration on disk puts the optical centre 1.5 m above the ground (0.75 m above the LiDAR), same x, y.
+    centre_a, centre_b = se3_inverse(fa.calib.T_cam_lidar)[:3, 3], se3_inverse(fb.calib.T_cam_lidar)[:3, 3]
+    np.testing.assert_allclose(centre_a, [0.10, 0.0, -0.15], atol=1e-9)
+    np.testing.assert_allclose(centre_b, [0.10, 0.0, 0.75], atol=1e-9)
+    np.testing.assert_allclose(fa.calib.T_cam_lidar[:3, :3], fb.calib.T_cam_lidar[:3, :3], atol=1e-12)  # same pitch
+    np.testing.assert_array_equal(fa.points_lidar, fb.points_lidar)  # the LiDAR and the route did not move
+    np.testing.assert_array_equal(fa.T_world_lidar, fb.T_world_lidar)
+    # The image is the new camera's: LiDAR returns projected through the new calibration meet its depth.
+    gt = load_ground_truth(tmp_path / "b", "0")
+    pr = project_lidar_to_image(fb.points_lidar, fb.calib.K, fb.calib.T_cam_lidar, fb.calib.height_px, fb.calib.width_px)
+    depth = gt.frame(0)["camera_depth_mm"].astype(np.float64) / 1000.0
+    uv = np.floor(pr.uv[pr.kept]).astype(int)
+    d = depth[uv[:, 1], uv[:, 0]]
+    ok = d > 0
+    assert ok.sum() > 300
+    assert np.median(np.abs(pr.depth_of_point_m[pr.kept][ok] - d[ok]) / d[ok]) < 0.02
+    assert np.abs(fa.image_rgb.astype(np.int16) - fb.image_rgb.astype(np.int16)).mean() > 5.0
