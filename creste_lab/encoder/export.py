@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,8 @@ from creste_lab.encoder.model import CresteEncoder, feature_p2p
 from creste_lab.types import Calibration
 
 __all__ = ["export_encoder", "load_exported", "load_safetensors", "input_contract", "EXPORT_VERSION"]
+
+log = logging.getLogger(__name__)
 
 EXPORT_VERSION = 1
 """Bumped when the artefact layout changes."""
@@ -54,7 +57,25 @@ def input_contract(model: CresteEncoder, pipeline: PipelineConfig, calib: Calibr
 
 
 def export_encoder(model: CresteEncoder, pipeline: PipelineConfig, out_dir: str | Path, calib: Calibration | None = None) -> Path:
-    """Write ``model.safetensors`` (semantic head dropped unless ``y_bev`` carries it) and ``contract.json``."""
+    """Write ``model.safetensors`` (semantic head dropped unless ``y_bev`` carries it) and ``contract.json``.
+
+    With ``calib`` the contract records the rig that calibration implies (its camera's offset and pitch, e.g. a
+    camera generated with ``--camera-height-m``) instead of the preset's, so the runtime and the closed-loop
+    simulator build the camera the encoder was trained on; a mount the rig model cannot describe keeps the preset's
+    rig, with a warning.
+    """
+    if calib is not None:
+        from creste_lab.sim.render import rig_for_camera_extrinsic
+
+        rig = rig_for_camera_extrinsic(pipeline.rig, calib.T_cam_lidar)
+        if rig is None:
+            log.warning("export_encoder: the calibration's camera is not a pitched mount the rig describes; the contract "
+                        "keeps preset %r's rig (a simulator would render another camera than this one)", pipeline.name)
+        elif rig != pipeline.rig:
+            log.info("export_encoder: the calibration's camera is mounted at %s m, pitch %.2f deg (preset %r: %s m, "
+                     "%.2f deg); the contract records the calibration's", rig.camera_offset_m, rig.camera_pitch_deg,
+                     pipeline.name, pipeline.rig.camera_offset_m, pipeline.rig.camera_pitch_deg)  # fmt: skip
+            pipeline = dataclasses.replace(pipeline, rig=rig)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     keep_sem = model.cfg.semantic_in_y_bev
