@@ -43,12 +43,35 @@ __all__ = [
     "lidar_to_pixel_matrix",
     "pixel_to_lidar_matrix",
     "T_CAM_FROM_ROBOT_AXES",
+    "pitched_camera_mount",
 ]
 
 # Rotation taking ego axes (x fwd, y left, z up) to OpenCV camera axes (x right, y down, z fwd).
 T_CAM_FROM_ROBOT_AXES = np.array(
     [[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
 )
+
+
+def pitched_camera_mount(T_cam_lidar: np.ndarray, *, atol: float = 1e-6) -> tuple[tuple[float, float, float], float] | None:
+    """``(offset_m, pitch_deg)`` of a camera pitched down about the LiDAR's y axis, from its LiDAR → camera extrinsic.
+
+    ``offset_m`` is the optical centre in the LiDAR frame and ``pitch_deg`` the downward tilt, the two numbers of
+    :class:`~creste_lab.config.RigConfig`'s camera mount; ``None`` if the extrinsic is not such a mount (a camera
+    rolled or turned on it). An encoder export records the rig its calibration implies with it, so that a simulator
+    renders the camera the encoder was trained on.
+
+    Example:
+        >>> T_lidar_cam = se3(rot_y(math.radians(10.0)), (0.1, 0.0, 0.75)) @ se3_inverse(T_CAM_FROM_ROBOT_AXES)
+        >>> pitched_camera_mount(se3_inverse(T_lidar_cam))
+        ((0.1, 0.0, 0.75), 10.0)
+    """
+    T = se3_inverse(np.asarray(T_cam_lidar, dtype=np.float64))
+    R = T[:3, :3] @ T_CAM_FROM_ROBOT_AXES[:3, :3]  # the pitch rotation, if this is a pitched camera
+    pitch = math.atan2(R[0, 2], R[0, 0])
+    if not np.allclose(R, rot_y(pitch), atol=atol):
+        return None
+    x, y, z = (round(float(v), 9) + 0.0 for v in T[:3, 3])  # + 0.0: no -0.0 in a contract
+    return (x, y, z), round(math.degrees(pitch), 9)
 
 
 # --------------------------------------------------------------------------------------------

@@ -23,6 +23,7 @@ from creste_lab.config import PipelineConfig
 from creste_lab.data.atomic import atomic_save_json, atomic_write_bytes
 from creste_lab.encoder.config import EncoderConfig
 from creste_lab.encoder.model import CresteEncoder, feature_p2p
+from creste_lab.geometry import pitched_camera_mount
 from creste_lab.types import Calibration
 
 __all__ = ["export_encoder", "load_exported", "load_safetensors", "input_contract", "EXPORT_VERSION"]
@@ -65,17 +66,17 @@ def export_encoder(model: CresteEncoder, pipeline: PipelineConfig, out_dir: str 
     rig, with a warning.
     """
     if calib is not None:
-        from creste_lab.sim.render import rig_for_camera_extrinsic
-
-        rig = rig_for_camera_extrinsic(pipeline.rig, calib.T_cam_lidar)
-        if rig is None:
+        mount = pitched_camera_mount(calib.T_cam_lidar)
+        if mount is None:
             log.warning("export_encoder: the calibration's camera is not a pitched mount the rig describes; the contract "
                         "keeps preset %r's rig (a simulator would render another camera than this one)", pipeline.name)
-        elif rig != pipeline.rig:
-            log.info("export_encoder: the calibration's camera is mounted at %s m, pitch %.2f deg (preset %r: %s m, "
-                     "%.2f deg); the contract records the calibration's", rig.camera_offset_m, rig.camera_pitch_deg,
-                     pipeline.name, pipeline.rig.camera_offset_m, pipeline.rig.camera_pitch_deg)  # fmt: skip
-            pipeline = dataclasses.replace(pipeline, rig=rig)
+        else:
+            rig = dataclasses.replace(pipeline.rig, camera_offset_m=mount[0], camera_pitch_deg=mount[1])
+            if rig != pipeline.rig:
+                log.info("export_encoder: the calibration's camera is mounted at %s m, pitch %.2f deg (preset %r: %s m, "
+                         "%.2f deg); the contract records the calibration's", rig.camera_offset_m, rig.camera_pitch_deg,
+                         pipeline.name, pipeline.rig.camera_offset_m, pipeline.rig.camera_pitch_deg)  # fmt: skip
+                pipeline = dataclasses.replace(pipeline, rig=rig)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     keep_sem = model.cfg.semantic_in_y_bev

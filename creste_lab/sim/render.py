@@ -19,7 +19,6 @@ LiDAR sweep is instantaneous (no motion distortion); there are no cast shadows.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -41,7 +40,6 @@ __all__ = [
     "LidarRender",
     "render_lidar",
     "rig_transforms",
-    "rig_for_camera_extrinsic",
     "lidar_directions",
 ]
 
@@ -266,33 +264,10 @@ def rig_transforms(xy_m: tuple[float, float], yaw_rad: float, ground_z_m: float,
         ``(T_world_lidar, T_lidar_cam)``, both 4×4.
     """
     T_world_lidar = se3(rot_z(yaw_rad), (xy_m[0], xy_m[1], ground_z_m + rig.lidar_height_m))
-    T_lidar_cam = se3(rot_y(math.radians(rig.camera_pitch_deg)) @ _R_EGO_CAM, rig.camera_offset_m)
+    R_ego_cam = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # columns: camera axes in ego
+    T_lidar_cam = se3(rot_y(math.radians(rig.camera_pitch_deg)) @ R_ego_cam, rig.camera_offset_m)
     return T_world_lidar, T_lidar_cam
 
-
-_R_EGO_CAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-"""Columns: the camera's optical axes (x right, y down, z forward) in the robot frame of an unpitched camera."""
-
-
-def rig_for_camera_extrinsic(rig: RigConfig, T_cam_lidar: np.ndarray, *, atol: float = 1e-6) -> RigConfig | None:
-    """``rig`` with its camera mount (offset, pitch) read from a LiDAR → camera extrinsic, or ``None`` if the
-    extrinsic is not a mount this rig model describes (a camera pitched about the robot's y axis only).
-
-    The inverse of :func:`rig_transforms`' ``T_lidar_cam``: an encoder export records the rig its calibration
-    implies, so that a simulator renders the camera the encoder was trained with.
-
-    Example:
-        >>> T_lidar_cam = rig_transforms((0.0, 0.0), 0.0, 0.0, RigConfig().with_camera_height(1.5))[1]
-        >>> rig_for_camera_extrinsic(RigConfig(), se3_inverse(T_lidar_cam)).camera_offset_m
-        (0.1, 0.0, 0.75)
-    """
-    T = se3_inverse(np.asarray(T_cam_lidar, dtype=np.float64))
-    R = T[:3, :3] @ _R_EGO_CAM.T  # the pitch rotation, if this is a pitched camera
-    pitch = math.atan2(R[0, 2], R[0, 0])
-    if not np.allclose(R, rot_y(pitch), atol=atol):
-        return None
-    x, y, z = (round(float(v), 9) + 0.0 for v in T[:3, 3])  # + 0.0: no -0.0 in the contract
-    return dataclasses.replace(rig, camera_offset_m=(x, y, z), camera_pitch_deg=round(math.degrees(pitch), 9))
 
 
 def _shade(win: SceneWindow, hits: RayHits, dirs: np.ndarray, style, sky_rgb: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
