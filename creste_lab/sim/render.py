@@ -27,7 +27,16 @@ import numpy as np
 from scipy import ndimage
 
 from creste_lab.config import CameraConfig, LidarConfig, RigConfig
-from creste_lab.geometry import RasterGrid, intrinsics_from_fov, pixel_rays, rot_y, rot_z, se3, se3_inverse
+from creste_lab.geometry import (
+    T_CAM_FROM_ROBOT_AXES,
+    RasterGrid,
+    intrinsics_from_fov,
+    pixel_rays,
+    rot_y,
+    rot_z,
+    se3,
+    se3_inverse,
+)
 from creste_lab.sim.scene import AgentBox, Terrain, World
 
 __all__ = [
@@ -264,10 +273,9 @@ def rig_transforms(xy_m: tuple[float, float], yaw_rad: float, ground_z_m: float,
         ``(T_world_lidar, T_lidar_cam)``, both 4×4.
     """
     T_world_lidar = se3(rot_z(yaw_rad), (xy_m[0], xy_m[1], ground_z_m + rig.lidar_height_m))
-    R_ego_cam = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # columns: camera axes in ego
+    R_ego_cam = T_CAM_FROM_ROBOT_AXES[:3, :3].T  # columns: camera axes in ego (geometry.pitched_camera_mount inverts this)
     T_lidar_cam = se3(rot_y(math.radians(rig.camera_pitch_deg)) @ R_ego_cam, rig.camera_offset_m)
     return T_world_lidar, T_lidar_cam
-
 
 
 def _shade(win: SceneWindow, hits: RayHits, dirs: np.ndarray, style, sky_rgb: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:

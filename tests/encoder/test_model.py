@@ -191,15 +191,17 @@ class TestTargetsAndExport:
         from creste_lab.geometry import rot_x, se3
         from creste_lab.sim.generate import rig_calibration
 
+        def contract_pipeline(name: str) -> PipelineConfig:
+            return PipelineConfig.from_dict(json.loads((tmp_path / name / "contract.json").read_text())["pipeline"])
+
         pc = tiny_pipeline()
         m = CresteEncoder(tiny_encoder_config(), pc).eval()
         export_encoder(m, pc, tmp_path / "low", tiny_calibration())  # the preset's own camera: its rig as it is
-        low = PipelineConfig.from_dict(json.loads((tmp_path / "low" / "contract.json").read_text())["pipeline"])
-        assert low.rig == pc.rig
+        assert contract_pipeline("low").rig == pc.rig
         high_pc = dataclasses.replace(pc, rig=pc.rig.with_camera_height(1.5))
         high_cal = rig_calibration(high_pc)  # a camera generated 1.5 m up, exported with the 0.6 m preset
         export_encoder(m, pc, tmp_path / "high", high_cal)
-        high = PipelineConfig.from_dict(json.loads((tmp_path / "high" / "contract.json").read_text())["pipeline"])
+        high = contract_pipeline("high")
         assert high.rig.camera_offset_m == (0.1, 0.0, 0.75) and high.rig.camera_pitch_deg == pytest.approx(10.0)
         # what a simulator builds from the contract is the camera the encoder was exported with
         np.testing.assert_allclose(rig_calibration(high).T_cam_lidar, high_cal.T_cam_lidar, atol=1e-9)
@@ -207,7 +209,7 @@ class TestTargetsAndExport:
         with caplog.at_level("WARNING", logger="creste_lab.encoder.export"):
             export_encoder(m, pc, tmp_path / "rolled", rolled)
         assert "not a pitched mount" in caplog.text
-        assert PipelineConfig.from_dict(json.loads((tmp_path / "rolled" / "contract.json").read_text())["pipeline"]).rig == pc.rig
+        assert contract_pipeline("rolled").rig == pc.rig
 
     def test_semantic_in_y_bev_appends_the_lifted_head_and_survives_export(self, tmp_path):
         torch.manual_seed(0)
@@ -283,4 +285,3 @@ def test_label_set_source_reads_the_writer_layout(tmp_path):
         src.load("0", 5)
     with pytest.raises(MissingLabelError, match="no label file"):
         src.load("0", 6)
-
